@@ -1,0 +1,31 @@
+# The few targets people type. Each creates .venv from nothing when needed.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+EXTRAS ?= test,plots
+STAMP := $(VENV)/.installed-$(EXTRAS)
+
+.PHONY: run test lint bench clean
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[$(EXTRAS)]"
+	touch $@
+
+run: $(STAMP)  ## the main job: benchmark the reference policies, write the leaderboard and pictures
+	$(BIN)/ca-env simulate --rules five --shape 10x5 --rounds 1000 --json
+
+test: $(STAMP)  ## the test suite (lint first: it is cheap)
+	$(BIN)/ruff check ca_env tests train baselines
+	$(BIN)/python -m pytest -q -n 2
+
+lint: $(STAMP)
+	$(BIN)/ruff check ca_env tests train baselines
+	$(BIN)/ruff format --check ca_env tests train baselines
+
+bench: $(STAMP)  ## speed figures of the simulator core
+	$(BIN)/python benchmarks/bench_core.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache build *.egg-info

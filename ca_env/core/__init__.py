@@ -1,0 +1,1 @@
+"""The pure simulator core: arrays and compiled kernels, no RL framework imports."""

@@ -1,0 +1,517 @@
+"""Compiled kernels over a batch of lattice worlds (numba, parallel over the batch axis).
+
+Every kernel takes the raw arrays of a :class:`ca_env.core.world.WorldBatch`:
+
+* ``cells``  ``(B, D, Hg, Wg) uint8``: category of every cell of each world's window
+  (EMPTY, OBSTACLE, MODULE + state); bit 7 is scratch for flood fills.
+* ``pos``    ``(B, N, 3) int64``: world (x, y, z) of every module.
+* ``state``  ``(B, N) uint8``: module state.
+* ``x0``     ``(B,) int64``: world x of window column 0; ``y0`` (int) world y of row 0.
+* ``stats``  ``(B, NUM_STATS) int64``: per-world counters, columns named by the ``S_*``
+  constants below.
+
+A world is processed by one thread from start to finish; modules within a world are updated
+one at a time in the scheduler's order, as the paper's model requires.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE
+from ca_env.core.rng import rng_bounded, rng_next, rng_permute
+
+# stats columns
+S_ROUNDS = 0  # rounds completed
+S_SUM_X = 1  # sum of module x (centroid * N), kept up to date move by move
+S_MOVES = 2  # moves executed
+S_WEST = 3  # westward moves (dx < 0)
+S_DEADLOCK = 4  # first round (1-based) at whose end no rule applied anywhere, -1 if none
+S_SPLIT = 5  # first round (1-based) that ended with the robot in several pieces, -1 if none
+S_CONNECTED_ROUNDS = 6  # rounds that ended in one piece
+S_SPLITS = 7  # times the robot went from one piece to several
+S_COMPONENTS = 8  # components at the end of the last checked round
+S_LARGEST = 9  # modules in the largest component then
+S_STATUS = 10  # 0 ok, 1 window must grow east-west, 2 window must grow north
+S_SKIPPED = 11  # chosen moves not executed because they had become illegal
+S_LOGGED = 12  # entries written to the move log
+S_STATE_CHANGES = 13  # state changes without a move
+NUM_STATS = 14
+
+STATUS_OK = 0
+STATUS_GROW_X = 1
+STATUS_GROW_Y = 2
+
+SCHED_ROUND_ROBIN = 0
+SCHED_ASYNC = 1
+SCHED_SYNC = 2
+
+_DIRS = DIRECTIONS.copy()
+
+
+@nb.njit(inline="always")
+def _is_module(c):
+    return (c & 0x7F) >= MODULE
+
+
+@nb.njit(cache=True)
+def is_legal(cells, b, z, gx, gy, d):
+    """Whether direction ``d`` is a legal move for the module at window cell (gx, gy)."""
+    if d == 0:
+        return True
+    dx = _DIRS[d, 0]
+    dy = _DIRS[d, 1]
+    if cells[b, z, gy + dy, gx + dx] != EMPTY:
+        return False
+    if dx == 0:
+        return (_is_module(cells[b, z, gy, gx + 1]) and _is_module(cells[b, z, gy + dy, gx + 1])) or (
+            _is_module(cells[b, z, gy, gx - 1]) and _is_module(cells[b, z, gy + dy, gx - 1])
+        )
+    if dy == 0:
+        return (_is_module(cells[b, z, gy + 1, gx]) and _is_module(cells[b, z, gy + 1, gx + dx])) or (
+            _is_module(cells[b, z, gy - 1, gx]) and _is_module(cells[b, z, gy - 1, gx + dx])
+        )
+    # convex transition: pivot at p+a, way past the corner p+b empty
+    if _is_module(cells[b, z, gy, gx + dx]) and cells[b, z, gy + dy, gx] == EMPTY:
+        return True
+    return _is_module(cells[b, z, gy + dy, gx]) and cells[b, z, gy, gx + dx] == EMPTY
+
+
+@nb.njit(cache=True)
+def legal_mask(cells, b, z, gx, gy):
+    """9-bit mask of legal directions (bit 0, stay, always set)."""
+    m = 1
+    for d in range(1, 9):
+        if is_legal(cells, b, z, gx, gy, d):
+            m |= 1 << d
+    return m
+
+
+@nb.njit(cache=True)
+def match_rule(cells, b, z, gx, gy, forbid, rx, ry, bits):
+    """Index of the first rule whose tests hold at (gx, gy), or -1. ``bits`` is scratch (C,)."""
+    n_cats = forbid.shape[1]
+    for c in range(n_cats):
+        bits[c] = 0
+    k = 0
+    for dy in range(-ry, ry + 1):
+        row = gy + dy
+        for dx in range(-rx, rx + 1):
+            bits[cells[b, z, row, gx + dx]] |= np.uint64(1) << np.uint64(k)
+            k += 1
+    for r in range(forbid.shape[0]):
+        ok = True
+        for c in range(n_cats):
+            if bits[c] & forbid[r, c]:
+                ok = False
+                break
+        if ok:
+            return r
+    return -1
+
+
+@nb.njit(cache=True)
+def apply_move(cells, pos, state, stats, x0, y0, b, i, d, new_state):
+    """Move module i one step in direction d (already known legal) and/or set its state."""
+    x = pos[b, i, 0]
+    y = pos[b, i, 1]
+    z = pos[b, i, 2]
+    gx = x - x0[b]
+    gy = y - y0
+    if new_state >= 0:
+        state[b, i] = new_state
+    if d != 0:
+        dx = _DIRS[d, 0]
+        dy = _DIRS[d, 1]
+        cells[b, z, gy, gx] = EMPTY
+        pos[b, i, 0] = x + dx
+        pos[b, i, 1] = y + dy
+        gx += dx
+        gy += dy
+        stats[b, S_SUM_X] += dx
+        stats[b, S_MOVES] += 1
+        if dx < 0:
+            stats[b, S_WEST] += 1
+    elif new_state >= 0:
+        stats[b, S_STATE_CHANGES] += 1
+    cells[b, z, gy, gx] = MODULE + state[b, i]
+
+
+@nb.njit(cache=True)
+def _fire(cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, bits, rule_counts):
+    """Apply the first matching rule to module i; return the rule index or -1."""
+    z = pos[b, i, 2]
+    gx = pos[b, i, 0] - x0[b]
+    gy = pos[b, i, 1] - y0
+    k = match_rule(cells, b, z, gx, gy, forbid, rx, ry, bits)
+    if k >= 0:
+        apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k])
+        rule_counts[b, k] += 1
+    return k
+
+
+@nb.njit(cache=True)
+def _log(log, stats, b, rnd, step, i, k):
+    n = stats[b, S_LOGGED]
+    if n < log.shape[1]:
+        log[b, n, 0] = rnd
+        log[b, n, 1] = step
+        log[b, n, 2] = i
+        log[b, n, 3] = k
+        stats[b, S_LOGGED] = n + 1
+
+
+@nb.njit(cache=True)
+def world_components(cells, pos, x0, y0, b, scratch_pos, stack):
+    """components() for world b, translating module positions into window coordinates."""
+    n = pos.shape[1]
+    for i in range(n):
+        scratch_pos[0, i, 0] = pos[b, i, 0] - x0[b]
+        scratch_pos[0, i, 1] = pos[b, i, 1] - y0
+        scratch_pos[0, i, 2] = pos[b, i, 2]
+    return _components_window(cells, scratch_pos, b, stack)
+
+
+@nb.njit(cache=True)
+def _components_window(cells, wpos, b, stack):
+    # wpos is (1, N, 3) of window coordinates for world b
+    n = wpos.shape[1]
+    depth = cells.shape[1]
+    height = cells.shape[2]
+    width = cells.shape[3]
+    count = 0
+    largest = 0
+    for start in range(n):
+        sx = wpos[0, start, 0]
+        sy = wpos[0, start, 1]
+        sz = wpos[0, start, 2]
+        if cells[b, sz, sy, sx] & 0x80:
+            continue
+        count += 1
+        cells[b, sz, sy, sx] |= 0x80
+        stack[0] = (sz * height + sy) * width + sx
+        top = 1
+        size = 0
+        while top > 0:
+            top -= 1
+            code = stack[top]
+            size += 1
+            gx = code % width
+            rest = code // width
+            gy = rest % height
+            gz = rest // height
+            for nb_i in range(6):
+                nz = gz
+                ny = gy
+                nx = gx
+                if nb_i == 0:
+                    nx += 1
+                elif nb_i == 1:
+                    nx -= 1
+                elif nb_i == 2:
+                    ny += 1
+                elif nb_i == 3:
+                    ny -= 1
+                elif nb_i == 4:
+                    nz += 1
+                else:
+                    nz -= 1
+                if nz < 0 or nz >= depth:
+                    continue
+                c = cells[b, nz, ny, nx]
+                if (c & 0x80) == 0 and c >= MODULE:
+                    cells[b, nz, ny, nx] = c | 0x80
+                    stack[top] = (nz * height + ny) * width + nx
+                    top += 1
+        if size > largest:
+            largest = size
+    for i in range(n):
+        cells[b, wpos[0, i, 2], wpos[0, i, 1], wpos[0, i, 0]] &= 0x7F
+    return count, largest
+
+
+@nb.njit(cache=True)
+def fill_window(cells, pos, state, x0, y0, b, tmap, tx0, ty0):
+    """Redraw world b's window from the terrain map and the module positions."""
+    depth = cells.shape[1]
+    height = cells.shape[2]
+    width = cells.shape[3]
+    t_h = tmap.shape[0]
+    t_w = tmap.shape[1]
+    for gy in range(height):
+        ty = y0 + gy - ty0
+        for gx in range(width):
+            if ty < 0:
+                v = 1
+            elif ty >= t_h:
+                v = 0
+            else:
+                tx = x0[b] + gx - tx0
+                if tx < 0:
+                    tx = 0
+                elif tx >= t_w:
+                    tx = t_w - 1
+                v = tmap[ty, tx]
+            for z in range(depth):
+                cells[b, z, gy, gx] = v
+    for i in range(pos.shape[1]):
+        cells[b, pos[b, i, 2], pos[b, i, 1] - y0, pos[b, i, 0] - x0[b]] = MODULE + state[b, i]
+
+
+@nb.njit(cache=True)
+def end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack):
+    """Book-keeping after a round: connectivity, then keep the window around the robot."""
+    stats[b, S_ROUNDS] += 1
+    rnd = stats[b, S_ROUNDS]
+    if check_conn:
+        count, largest = world_components(cells, pos, x0, y0, b, wpos, stack)
+        if count == 1:
+            stats[b, S_CONNECTED_ROUNDS] += 1
+        else:
+            if stats[b, S_COMPONENTS] == 1:
+                stats[b, S_SPLITS] += 1
+            if stats[b, S_SPLIT] < 0:
+                stats[b, S_SPLIT] = rnd
+        stats[b, S_COMPONENTS] = count
+        stats[b, S_LARGEST] = largest
+    n = pos.shape[1]
+    width = cells.shape[3]
+    height = cells.shape[2]
+    min_x = pos[b, 0, 0]
+    max_x = min_x
+    max_y = pos[b, 0, 1]
+    for i in range(1, n):
+        x = pos[b, i, 0]
+        if x < min_x:
+            min_x = x
+        if x > max_x:
+            max_x = x
+        if pos[b, i, 1] > max_y:
+            max_y = pos[b, i, 1]
+    margin = max(rx, ry) + 2
+    if max_y - y0 > height - 1 - margin:
+        stats[b, S_STATUS] = STATUS_GROW_Y
+        return
+    if min_x - x0[b] < margin or max_x - x0[b] > width - 1 - margin:
+        if max_x - min_x + 2 * margin + 2 > width:
+            stats[b, S_STATUS] = STATUS_GROW_X
+            return
+        x0[b] = (min_x + max_x) // 2 - width // 2
+        fill_window(cells, pos, state, x0, y0, b, tmap, tx0, ty0)
+
+
+@nb.njit(cache=True)
+def _any_rule_applies(cells, pos, x0, y0, b, forbid, rx, ry, bits):
+    for i in range(pos.shape[1]):
+        if (
+            match_rule(cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0, forbid, rx, ry, bits)
+            >= 0
+        ):
+            return True
+    return False
+
+
+@nb.njit(cache=True)
+def execute_in_order(cells, pos, state, stats, x0, y0, b, order, actions, new_states, log, rnd):
+    """Execute world b's chosen actions in ``order``, re-checking legality at each turn.
+
+    ``actions[i]`` is a direction, ``new_states[i]`` a state or -1 (both rows of world b). A move that is no
+    longer legal when its turn comes is skipped (and counted); a state change still applies.
+    Returns the number of executed moves or state changes.
+    """
+    done = 0
+    for step in range(order.shape[0]):
+        i = order[step]
+        d = actions[i]
+        s = new_states[i]
+        if d == 0 and s < 0:
+            continue
+        if d != 0:
+            gx = pos[b, i, 0] - x0[b]
+            gy = pos[b, i, 1] - y0
+            if not is_legal(cells, b, pos[b, i, 2], gx, gy, d):
+                stats[b, S_SKIPPED] += 1
+                d = 0
+                if s < 0:
+                    continue
+        apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
+        _log(log, stats, b, rnd, step, i, d)
+        done += 1
+    return done
+
+
+@nb.njit(parallel=True, cache=True)
+def run_rule_rounds(
+    cells,
+    pos,
+    state,
+    x0,
+    y0,
+    rng,
+    stats,
+    rule_counts,
+    log,
+    target_rounds,
+    forbid,
+    moves,
+    set_states,
+    rx,
+    ry,
+    scheduler,
+    check_conn,
+    tmap,
+    tx0,
+    ty0,
+):
+    """Run every world until ``stats[b, S_ROUNDS] == target_rounds`` or its window must grow."""
+    n_worlds = pos.shape[0]
+    n = pos.shape[1]
+    n_cats = forbid.shape[1]
+    for b in nb.prange(n_worlds):
+        if stats[b, S_STATUS] != STATUS_OK:
+            continue
+        bits = np.zeros(n_cats, dtype=np.uint64)
+        order = np.empty(n, dtype=np.int64)
+        wpos = np.empty((1, n, 3), dtype=np.int64)
+        stack = np.empty(n, dtype=np.int64)
+        actions = np.zeros(n, dtype=np.int64)
+        new_states = np.zeros(n, dtype=np.int64)
+        s = rng[b]
+        while stats[b, S_ROUNDS] < target_rounds:
+            rnd = stats[b, S_ROUNDS] + 1
+            matched = 0
+            if scheduler == SCHED_ROUND_ROBIN:
+                for i in range(n):
+                    order[i] = i
+                rng_permute(s, order)
+                for step in range(n):
+                    i = order[step]
+                    k = _fire(
+                        cells,
+                        pos,
+                        state,
+                        stats,
+                        x0,
+                        y0,
+                        b,
+                        i,
+                        forbid,
+                        moves,
+                        set_states,
+                        rx,
+                        ry,
+                        bits,
+                        rule_counts,
+                    )
+                    if k >= 0:
+                        matched += 1
+                        _log(log, stats, b, rnd, step, i, k)
+                deadlocked = matched == 0
+            elif scheduler == SCHED_ASYNC:
+                for step in range(n):
+                    i = rng_bounded(s, n)
+                    k = _fire(
+                        cells,
+                        pos,
+                        state,
+                        stats,
+                        x0,
+                        y0,
+                        b,
+                        i,
+                        forbid,
+                        moves,
+                        set_states,
+                        rx,
+                        ry,
+                        bits,
+                        rule_counts,
+                    )
+                    if k >= 0:
+                        matched += 1
+                        _log(log, stats, b, rnd, step, i, k)
+                deadlocked = matched == 0 and not _any_rule_applies(
+                    cells, pos, x0, y0, b, forbid, rx, ry, bits
+                )
+            else:
+                # synchronous: every module decides on the same snapshot, then moves run in a
+                # random order and a move that has become illegal is skipped
+                for i in range(n):
+                    k = match_rule(
+                        cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0, forbid, rx, ry, bits
+                    )
+                    if k >= 0:
+                        matched += 1
+                        actions[i] = moves[k]
+                        new_states[i] = set_states[k]
+                        rule_counts[b, k] += 1
+                    else:
+                        actions[i] = 0
+                        new_states[i] = -1
+                    order[i] = i
+                rng_permute(s, order)
+                execute_in_order(cells, pos, state, stats, x0, y0, b, order, actions, new_states, log, rnd)
+                deadlocked = matched == 0
+            if deadlocked and stats[b, S_DEADLOCK] < 0:
+                stats[b, S_DEADLOCK] = rnd
+            end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack)
+            if stats[b, S_STATUS] != STATUS_OK:
+                break
+
+
+@nb.njit(parallel=True, cache=True)
+def execute_actions(
+    cells, pos, state, x0, y0, rng, stats, log, actions, new_states, tmap, tx0, ty0, rx, ry, check_conn
+):
+    """One round of externally chosen actions for every world (the RL step).
+
+    Actions were chosen on the round's opening state; they run in a fresh random order
+    per world and a move that is no longer legal at its turn is skipped.
+    """
+    n_worlds = pos.shape[0]
+    n = pos.shape[1]
+    for b in nb.prange(n_worlds):
+        order = np.empty(n, dtype=np.int64)
+        wpos = np.empty((1, n, 3), dtype=np.int64)
+        stack = np.empty(n, dtype=np.int64)
+        for i in range(n):
+            order[i] = i
+        rng_permute(rng[b], order)
+        execute_in_order(
+            cells, pos, state, stats, x0, y0, b, order, actions[b], new_states[b], log, stats[b, S_ROUNDS] + 1
+        )
+        end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack)
+
+
+@nb.njit(parallel=True, cache=True)
+def legal_masks(cells, pos, x0, y0, out):
+    """``out[b, i]`` = 9-bit legal-move mask of every module."""
+    for b in nb.prange(pos.shape[0]):
+        for i in range(pos.shape[1]):
+            out[b, i] = legal_mask(cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0)
+
+
+@nb.njit(parallel=True, cache=True)
+def count_components(cells, pos, x0, y0, out):
+    """``out[b] = (components, largest)`` for every world."""
+    n = pos.shape[1]
+    for b in nb.prange(pos.shape[0]):
+        wpos = np.empty((1, n, 3), dtype=np.int64)
+        stack = np.empty(n, dtype=np.int64)
+        c, big = world_components(cells, pos, x0, y0, b, wpos, stack)
+        out[b, 0] = c
+        out[b, 1] = big
+
+
+@nb.njit(cache=True)
+def draw_permutation(rng_state, n):
+    """A round-robin order from one world's stream (exposed for tests and executors)."""
+    order = np.arange(n)
+    rng_permute(rng_state, order)
+    return order
+
+
+@nb.njit(cache=True)
+def draw_next(rng_state):
+    return rng_next(rng_state)

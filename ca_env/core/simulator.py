@@ -1,0 +1,150 @@
+"""Run a rule set on a batch of worlds under one of the schedulers, and report metrics."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ca_env.core import kernels as K
+from ca_env.core.world import Shape, WorldBatch
+from ca_env.rulelang import RuleSet, load_rules
+from ca_env.terrain import Terrain
+
+SCHEDULERS = {
+    "round-robin": K.SCHED_ROUND_ROBIN,
+    "async": K.SCHED_ASYNC,
+    "sync": K.SCHED_SYNC,
+}
+
+
+@dataclass(frozen=True)
+class RunSummary:
+    """What happened in one world. Rounds are 1-based; None means "never"."""
+
+    modules: int
+    rounds: int
+    displacement: float  # centroid x moved east since reset
+    velocity: float  # displacement per round
+    moves: int
+    state_changes: int
+    westward_moves: int
+    moves_per_rule: dict[str, int]
+    skipped_moves: int
+    disconnected_round: int | None
+    deadlock_round: int | None
+    components: int
+    largest_component: int
+    connected_rounds: int
+    splits: int
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+class Simulator:
+    """A rule set driving B independent worlds (the batch axis RL needs from the start).
+
+    Example:
+        >>> sim = Simulator("five", shape="10x5", seed=0)
+        >>> sim.run(100)
+        >>> sim.summary().disconnected_round is None
+        True
+    """
+
+    def __init__(
+        self,
+        rules: RuleSet | str | Path,
+        shape: str | Shape = "10x5",
+        terrain: str | Terrain = "flat",
+        batch: int = 1,
+        scheduler: str = "round-robin",
+        seed: int = 0,
+        check_connectivity: bool = True,
+        log_capacity: int = 0,
+    ) -> None:
+        self.rules = rules if isinstance(rules, RuleSet) else load_rules(rules)
+        if scheduler not in SCHEDULERS:
+            raise ValueError(f"unknown scheduler {scheduler!r} (one of {', '.join(SCHEDULERS)})")
+        self.scheduler = scheduler
+        self.check_connectivity = check_connectivity
+        self.world = WorldBatch.create(
+            shape,
+            terrain,
+            batch=batch,
+            seed=seed,
+            radius=(max(2, self.rules.radius_x), max(2, self.rules.radius_y)),
+            initial_state=self.rules.initial_state,
+        )
+        self.rule_counts = np.zeros((batch, len(self.rules.rules)), dtype=np.int64)
+        #: (B, capacity, 4) int64 move log: (round, step in round, module, rule) per fired rule
+        self.log = np.zeros((batch, log_capacity, 4), dtype=np.int64)
+
+    @property
+    def rounds(self) -> int:
+        return int(self.world.stats[:, K.S_ROUNDS].min())
+
+    def run(self, rounds: int) -> None:
+        """Advance every world by ``rounds`` rounds."""
+        if rounds < 0:
+            raise ValueError(f"rounds must be >= 0, got {rounds}")
+        target = self.rounds + rounds
+        w, r = self.world, self.rules
+        while True:
+            K.run_rule_rounds(
+                w.cells,
+                w.pos,
+                w.state,
+                w.x0,
+                w.y0,
+                w.rng,
+                w.stats,
+                self.rule_counts,
+                self.log,
+                target,
+                r.forbid,
+                r.moves,
+                r.set_states,
+                r.radius_x,
+                r.radius_y,
+                SCHEDULERS[self.scheduler],
+                self.check_connectivity,
+                w.tmap,
+                w.terrain.x_min,
+                w.terrain.y_min,
+            )
+            if not w.handle_growth():
+                break
+
+    def logged_moves(self, b: int = 0) -> np.ndarray:
+        """(M, 4) rows (round, step, module, rule) recorded for world b."""
+        return self.log[b, : min(self.world.stats[b, K.S_LOGGED], self.log.shape[1])]
+
+    def summary(self, b: int = 0) -> RunSummary:
+        s = self.world.stats[b]
+        n = self.world.modules
+        rounds = int(s[K.S_ROUNDS])
+        displacement = float(s[K.S_SUM_X] - self.world.start_sum_x[b]) / n
+        return RunSummary(
+            modules=n,
+            rounds=rounds,
+            displacement=displacement,
+            velocity=displacement / rounds if rounds else 0.0,
+            moves=int(s[K.S_MOVES]),
+            state_changes=int(s[K.S_STATE_CHANGES]),
+            westward_moves=int(s[K.S_WEST]),
+            moves_per_rule={
+                name: int(c) for name, c in zip(self.rules.rule_names, self.rule_counts[b], strict=True)
+            },
+            skipped_moves=int(s[K.S_SKIPPED]),
+            disconnected_round=None if s[K.S_SPLIT] < 0 else int(s[K.S_SPLIT]),
+            deadlock_round=None if s[K.S_DEADLOCK] < 0 else int(s[K.S_DEADLOCK]),
+            components=int(s[K.S_COMPONENTS]),
+            largest_component=int(s[K.S_LARGEST]),
+            connected_rounds=int(s[K.S_CONNECTED_ROUNDS]),
+            splits=int(s[K.S_SPLITS]),
+        )
+
+    def summaries(self) -> list[RunSummary]:
+        return [self.summary(b) for b in range(self.world.batch)]

@@ -1,0 +1,1 @@
+"""Rule-set files; installed as the package data ``ca_env.rulesets``."""
