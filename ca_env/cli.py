@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: Modules under ``ca_env`` that contribute a sub-command through ``add_parser(sub)``.
-_EXTRA_COMMANDS: tuple[str, ...] = ()
+_EXTRA_COMMANDS: tuple[str, ...] = ("verify", "bench")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

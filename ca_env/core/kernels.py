@@ -37,7 +37,8 @@ S_STATUS = 10  # 0 ok, 1 window must grow east-west, 2 window must grow north
 S_SKIPPED = 11  # chosen moves not executed because they had become illegal
 S_LOGGED = 12  # entries written to the move log
 S_STATE_CHANGES = 13  # state changes without a move
-NUM_STATS = 14
+S_DIRTY = 14  # 1 when a move this round may have split the robot (a full flood fill decides)
+NUM_STATS = 15
 
 STATUS_OK = 0
 STATUS_GROW_X = 1
@@ -88,30 +89,92 @@ def legal_mask(cells, b, z, gx, gy):
     return m
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def match_rule(cells, b, z, gx, gy, forbid, rx, ry, bits):
-    """Index of the first rule whose tests hold at (gx, gy), or -1. ``bits`` is scratch (C,)."""
+    """Index of the first rule whose tests hold at (gx, gy), or -1.
+
+    The window is read once, without branches, into bit boards (modules, obstacles, and one
+    per non-zero state); a rule holds when no category has a bit where the rule forbids it.
+    ``bits`` is unused scratch kept for signature stability.
+    """
     n_cats = forbid.shape[1]
-    for c in range(n_cats):
-        bits[c] = 0
-    k = 0
+    mod = np.uint64(0)
+    obs = np.uint64(0)
+    st1 = np.uint64(0)
+    st2 = np.uint64(0)
+    st3 = np.uint64(0)
+    k = np.uint64(0)
+    one = np.uint64(1)
     for dy in range(-ry, ry + 1):
-        row = gy + dy
         for dx in range(-rx, rx + 1):
-            bits[cells[b, z, row, gx + dx]] |= np.uint64(1) << np.uint64(k)
-            k += 1
+            c = cells[b, z, gy + dy, gx + dx]
+            mod |= np.uint64(c >= 2) << k
+            obs |= np.uint64(c == 1) << k
+            st1 |= np.uint64(c == 3) << k
+            st2 |= np.uint64(c == 4) << k
+            st3 |= np.uint64(c == 5) << k
+            k += one
+    full = (one << k) - one
+    empty = full & ~(mod | obs)
+    st0 = mod & ~(st1 | st2 | st3)
     for r in range(forbid.shape[0]):
-        ok = True
-        for c in range(n_cats):
-            if bits[c] & forbid[r, c]:
-                ok = False
-                break
-        if ok:
+        hit = (empty & forbid[r, 0]) | (obs & forbid[r, 1]) | (st0 & forbid[r, 2])
+        if n_cats > 3:
+            hit |= st1 & forbid[r, 3]
+            if n_cats > 4:
+                hit |= st2 & forbid[r, 4]
+                if n_cats > 5:
+                    hit |= st3 & forbid[r, 5]
+        if hit == 0:
             return r
     return -1
 
 
+_ALL27 = (1 << 27) - 1
+_NOT_COL0 = _ALL27 ^ 0x1249249
+_NOT_COL2 = _ALL27 ^ 0x4924924
+_NOT_ROW0 = _ALL27 ^ 0x1C0E07
+_NOT_ROW2 = _ALL27 ^ 0x70381C0
+
+
 @nb.njit(cache=True)
+def locally_connected(cells, b, z, gx, gy, dx, dy):
+    """After a move from window cell p=(gx, gy) by (dx, dy): are p's former face neighbours
+    and the mover joined to each other inside the 3x3x3 box around p?
+
+    A sufficient condition for the robot to stay in one piece (any path through p can be
+    rerouted inside the box), so a full flood fill is needed only when it fails.
+    """
+    depth = cells.shape[1]
+    occupied = 0
+    for dz in range(-1, 2):
+        zz = z + dz
+        if zz < 0 or zz >= depth:
+            continue
+        for yy in range(-1, 2):
+            for xx in range(-1, 2):
+                if (cells[b, zz, gy + yy, gx + xx] & 0x7F) >= MODULE:
+                    occupied |= 1 << ((dz + 1) * 9 + (yy + 1) * 3 + (xx + 1))
+    faces = (1 << 12) | (1 << 14) | (1 << 10) | (1 << 16) | (1 << 4) | (1 << 22)
+    need = occupied & faces
+    reach = 1 << (13 + dy * 3 + dx)
+    while True:
+        grow = (
+            reach
+            | ((reach & _NOT_COL2) << 1)
+            | ((reach & _NOT_COL0) >> 1)
+            | ((reach & _NOT_ROW2) << 3)
+            | ((reach & _NOT_ROW0) >> 3)
+            | ((reach << 9) & _ALL27)
+            | (reach >> 9)
+        ) & occupied
+        if grow == reach:
+            break
+        reach = grow
+    return (need & ~reach) == 0
+
+
+@nb.njit(cache=True, inline="always")
 def apply_move(cells, pos, state, stats, x0, y0, b, i, d, new_state):
     """Move module i one step in direction d (already known legal) and/or set its state."""
     x = pos[b, i, 0]
@@ -133,17 +196,37 @@ def apply_move(cells, pos, state, stats, x0, y0, b, i, d, new_state):
         stats[b, S_MOVES] += 1
         if dx < 0:
             stats[b, S_WEST] += 1
-    elif new_state >= 0:
+        cells[b, z, gy, gx] = MODULE + state[b, i]
+        if stats[b, S_DIRTY] == 0 and not locally_connected(cells, b, z, gx - dx, gy - dy, dx, dy):
+            stats[b, S_DIRTY] = 1
+        return
+    if new_state >= 0:
         stats[b, S_STATE_CHANGES] += 1
     cells[b, z, gy, gx] = MODULE + state[b, i]
 
 
-@nb.njit(cache=True)
-def _fire(cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, bits, rule_counts):
+@nb.njit(inline="always")
+def _enclosed(cells, b, z, gx, gy):
+    """All four faces covered: no move is legal, so no moving rule can fire (a shortcut that
+    is exact because the loader proves every rule's move legal in every matching window)."""
+    return (
+        cells[b, z, gy + 1, gx] != EMPTY
+        and cells[b, z, gy - 1, gx] != EMPTY
+        and cells[b, z, gy, gx + 1] != EMPTY
+        and cells[b, z, gy, gx - 1] != EMPTY
+    )
+
+
+@nb.njit(cache=True, inline="always")
+def _fire(
+    cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, bits, rule_counts, moves_only
+):
     """Apply the first matching rule to module i; return the rule index or -1."""
     z = pos[b, i, 2]
     gx = pos[b, i, 0] - x0[b]
     gy = pos[b, i, 1] - y0
+    if moves_only and _enclosed(cells, b, z, gx, gy):
+        return -1
     k = match_rule(cells, b, z, gx, gy, forbid, rx, ry, bits)
     if k >= 0:
         apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k])
@@ -151,7 +234,7 @@ def _fire(cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx,
     return k
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _log(log, stats, b, rnd, step, i, k):
     n = stats[b, S_LOGGED]
     if n < log.shape[1]:
@@ -265,7 +348,11 @@ def end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, ch
     stats[b, S_ROUNDS] += 1
     rnd = stats[b, S_ROUNDS]
     if check_conn:
-        count, largest = world_components(cells, pos, x0, y0, b, wpos, stack)
+        if stats[b, S_DIRTY] or stats[b, S_COMPONENTS] != 1:
+            count, largest = world_components(cells, pos, x0, y0, b, wpos, stack)
+        else:
+            count, largest = 1, pos.shape[1]
+        stats[b, S_DIRTY] = 0
         if count == 1:
             stats[b, S_CONNECTED_ROUNDS] += 1
         else:
@@ -368,6 +455,10 @@ def run_rule_rounds(
     n_worlds = pos.shape[0]
     n = pos.shape[1]
     n_cats = forbid.shape[1]
+    moves_only = True
+    for k in range(moves.shape[0]):
+        if moves[k] == 0:
+            moves_only = False
     for b in nb.prange(n_worlds):
         if stats[b, S_STATUS] != STATUS_OK:
             continue
@@ -403,6 +494,7 @@ def run_rule_rounds(
                         ry,
                         bits,
                         rule_counts,
+                        moves_only,
                     )
                     if k >= 0:
                         matched += 1
@@ -427,6 +519,7 @@ def run_rule_rounds(
                         ry,
                         bits,
                         rule_counts,
+                        moves_only,
                     )
                     if k >= 0:
                         matched += 1

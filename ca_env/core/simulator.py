@@ -122,29 +122,32 @@ class Simulator:
         return self.log[b, : min(self.world.stats[b, K.S_LOGGED], self.log.shape[1])]
 
     def summary(self, b: int = 0) -> RunSummary:
-        s = self.world.stats[b]
-        n = self.world.modules
-        rounds = int(s[K.S_ROUNDS])
-        displacement = float(s[K.S_SUM_X] - self.world.start_sum_x[b]) / n
-        return RunSummary(
-            modules=n,
-            rounds=rounds,
-            displacement=displacement,
-            velocity=displacement / rounds if rounds else 0.0,
-            moves=int(s[K.S_MOVES]),
-            state_changes=int(s[K.S_STATE_CHANGES]),
-            westward_moves=int(s[K.S_WEST]),
-            moves_per_rule={
-                name: int(c) for name, c in zip(self.rules.rule_names, self.rule_counts[b], strict=True)
-            },
-            skipped_moves=int(s[K.S_SKIPPED]),
-            disconnected_round=None if s[K.S_SPLIT] < 0 else int(s[K.S_SPLIT]),
-            deadlock_round=None if s[K.S_DEADLOCK] < 0 else int(s[K.S_DEADLOCK]),
-            components=int(s[K.S_COMPONENTS]),
-            largest_component=int(s[K.S_LARGEST]),
-            connected_rounds=int(s[K.S_CONNECTED_ROUNDS]),
-            splits=int(s[K.S_SPLITS]),
-        )
+        return summarize(self.world, b, self.rules.rule_names, self.rule_counts)
 
     def summaries(self) -> list[RunSummary]:
         return [self.summary(b) for b in range(self.world.batch)]
+
+
+def summarize(world: WorldBatch, b: int, rule_names: tuple[str, ...], rule_counts: np.ndarray) -> RunSummary:
+    """The RunSummary of world b, read off its stats row."""
+    s = world.stats[b]
+    n = world.modules
+    rounds = int(s[K.S_ROUNDS])
+    displacement = float(s[K.S_SUM_X] - world.start_sum_x[b]) / n
+    return RunSummary(
+        modules=n,
+        rounds=rounds,
+        displacement=displacement,
+        velocity=displacement / rounds if rounds else 0.0,
+        moves=int(s[K.S_MOVES]),
+        state_changes=int(s[K.S_STATE_CHANGES]),
+        westward_moves=int(s[K.S_WEST]),
+        moves_per_rule={name: int(c) for name, c in zip(rule_names, rule_counts[b], strict=True)},
+        skipped_moves=int(s[K.S_SKIPPED]),
+        disconnected_round=None if s[K.S_SPLIT] < 0 else int(s[K.S_SPLIT]),
+        deadlock_round=None if s[K.S_DEADLOCK] < 0 else int(s[K.S_DEADLOCK]),
+        components=int(s[K.S_COMPONENTS]),
+        largest_component=int(s[K.S_LARGEST]),
+        connected_rounds=int(s[K.S_CONNECTED_ROUNDS]),
+        splits=int(s[K.S_SPLITS]),
+    )

@@ -1,0 +1,325 @@
+"""The paper's exact semantics for any policy, at the cost of a few batched calls per round.
+
+Under random round-robin (and fully asynchronous scheduling) each module looks at the lattice
+*at its own turn*, after the moves of the modules before it. Calling a policy once per turn
+would cost N calls a round. Instead every remaining turn of the round is decided in one
+batched call on the current state, and the turns are then walked in schedule order: a
+decision is executed if nothing in the module's neighbourhood has changed since it was made
+(so it is exactly the decision it would have made at its own turn); otherwise the turn is
+deferred to the next pass, together with every later turn that could interact with it. Only
+turns that cannot influence each other change places, and those commute, so the result is
+the one-at-a-time result exactly (``tests/test_executor.py`` checks it against the compiled
+rule kernel move by move). Most modules of a robot do not move in a given round, so a round
+takes a few passes. Deterministic policies give identical trajectories; a stochastic policy
+gets fresh draws for deferred turns (same distribution, different stream).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numba as nb
+import numpy as np
+
+from ca_env.core import kernels as K
+from ca_env.core.geometry import DIRECTIONS, MODULE
+from ca_env.core.rng import rng_bounded, rng_permute
+from ca_env.core.simulator import SCHEDULERS, RunSummary, summarize
+from ca_env.core.world import Shape, WorldBatch
+from ca_env.policies import Policy, make_policy
+from ca_env.terrain import Terrain
+
+
+@nb.njit(parallel=True, cache=True)
+def gather_neighbourhoods(cells, pos, x0, y0, b_idx, i_idx, radius, out, legal):
+    """``out[m]`` = categories around module ``i_idx[m]`` of world ``b_idx[m]`` (row = dy + r),
+    ``legal[m]`` its 9-bit legal-move mask."""
+    side = 2 * radius + 1
+    for m in nb.prange(b_idx.shape[0]):
+        b = b_idx[m]
+        i = i_idx[m]
+        z = pos[b, i, 2]
+        gx = pos[b, i, 0] - x0[b]
+        gy = pos[b, i, 1] - y0
+        for row in range(side):
+            for col in range(side):
+                out[m, row, col] = cells[b, z, gy + row - radius, gx + col - radius] & 0x7F
+        legal[m] = K.legal_mask(cells, b, z, gx, gy)
+
+
+def neighbourhoods(world: WorldBatch, b_idx: np.ndarray, i_idx: np.ndarray, radius: int) -> np.ndarray:
+    """(M, 2r+1, 2r+1) uint8 categories around the given modules (see ca_env.policies)."""
+    if radius > min(world.radius_x, world.radius_y):
+        raise ValueError(f"radius {radius} exceeds the world's margin ({world.radius_x}, {world.radius_y})")
+    b_idx = np.ascontiguousarray(b_idx, dtype=np.int64)
+    i_idx = np.ascontiguousarray(i_idx, dtype=np.int64)
+    out = np.empty((len(b_idx), 2 * radius + 1, 2 * radius + 1), dtype=np.uint8)
+    legal = np.empty(len(b_idx), dtype=np.int64)
+    gather_neighbourhoods(world.cells, world.pos, world.x0, world.y0, b_idx, i_idx, radius, out, legal)
+    return out
+
+
+@nb.njit(parallel=True, cache=True)
+def draw_turns(rng, n, scheduler, turns):
+    """The round's turn list per world: a permutation (round-robin) or n uniform draws (async)."""
+    for b in nb.prange(rng.shape[0]):
+        s = rng[b]
+        if scheduler == K.SCHED_ASYNC:
+            for t in range(n):
+                turns[b, t] = rng_bounded(s, n)
+        else:
+            for t in range(n):
+                turns[b, t] = t
+            rng_permute(s, turns[b])
+
+
+@nb.njit(parallel=True, cache=True)
+def speculative_pass(
+    cells,
+    pos,
+    state,
+    stats,
+    x0,
+    y0,
+    turns,
+    done,
+    decision_at,
+    moves,
+    new_states,
+    radius,
+    stamp,
+    pass_id,
+    seen,
+    log,
+    acted,
+    rnd,
+):
+    """Walk each world's remaining turns in order, executing those whose decision is still valid.
+
+    Every remaining turn was decided on the state at the start of the pass. A turn's decision
+    is valid when no cell of its window has been *touched* in this pass: changed by an
+    executed turn, or within reach of a deferred one (a deferred turn of a module that has
+    been deferred k times may move k cells before it acts). Invalid turns are deferred and
+    marked, so later turns that could observe them, or be observed by them, wait as well:
+    the order of every pair of interacting turns is kept, and only commuting ones are swapped.
+    """
+    depth = stamp.shape[1]
+    height = stamp.shape[2]
+    width = stamp.shape[3]
+    for b in nb.prange(turns.shape[0]):
+        for i in range(pos.shape[1]):
+            seen[b, i] = 0
+        for t in range(turns.shape[1]):
+            if done[b, t]:
+                continue
+            i = turns[b, t]
+            z = pos[b, i, 2]
+            gx = pos[b, i, 0] - x0[b]
+            gy = pos[b, i, 1] - y0
+            clean = True
+            for yy in range(gy - radius, gy + radius + 1):
+                for xx in range(gx - radius, gx + radius + 1):
+                    if stamp[b, z, yy, xx] == pass_id:
+                        clean = False
+            if not clean:
+                seen[b, i] += 1
+                reach = seen[b, i]
+                for yy in range(max(0, gy - reach), min(height, gy + reach + 1)):
+                    for xx in range(max(0, gx - reach), min(width, gx + reach + 1)):
+                        stamp[b, z, yy, xx] = pass_id
+                continue
+            done[b, t] = True
+            m = decision_at[b, t]
+            d = moves[m]
+            s = new_states[m]
+            if d == 0 and s < 0:
+                continue
+            if d != 0 and not K.is_legal(cells, b, z, gx, gy, d):
+                stats[b, K.S_SKIPPED] += 1
+                d = 0
+                if s < 0:
+                    continue
+            acted[b] += 1
+            stamp[b, z, gy, gx] = pass_id
+            K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
+            stamp[b, z, pos[b, i, 1] - y0, pos[b, i, 0] - x0[b]] = pass_id
+            n = stats[b, K.S_LOGGED]
+            if n < log.shape[1]:
+                log[b, n, 0] = rnd
+                log[b, n, 1] = t
+                log[b, n, 2] = i
+                log[b, n, 3] = d
+                stats[b, K.S_LOGGED] = n + 1
+
+
+@nb.njit(parallel=True, cache=True)
+def finish_round(
+    cells, pos, state, x0, y0, stats, tmap, tx0, ty0, rx, ry, check_conn, acted, deadlock_candidate
+):
+    for b in nb.prange(pos.shape[0]):
+        if stats[b, K.S_STATUS] != K.STATUS_OK:
+            continue
+        n = pos.shape[1]
+        wpos = np.empty((1, n, 3), dtype=np.int64)
+        stack = np.empty(n, dtype=np.int64)
+        if acted[b] == 0 and deadlock_candidate[b] and stats[b, K.S_DEADLOCK] < 0:
+            stats[b, K.S_DEADLOCK] = stats[b, K.S_ROUNDS] + 1
+        K.end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack)
+
+
+class PolicyRunner:
+    """Drive B worlds with any :class:`~ca_env.policies.Policy` under the paper's semantics.
+
+    Same constructor arguments and summaries as :class:`~ca_env.core.simulator.Simulator`;
+    with ``RulePolicy(rules)`` both produce identical trajectories from the same seed.
+    ``policy_seed`` seeds the generator handed to stochastic policies.
+    """
+
+    def __init__(
+        self,
+        policy: Policy | str | Path,
+        shape: str | Shape = "10x5",
+        terrain: str | Terrain = "flat",
+        batch: int = 1,
+        scheduler: str = "round-robin",
+        seed: int = 0,
+        check_connectivity: bool = True,
+        log_capacity: int = 0,
+        policy_seed: int | None = None,
+    ) -> None:
+        self.policy = policy if isinstance(policy, Policy) else make_policy(str(policy))
+        if scheduler not in SCHEDULERS:
+            raise ValueError(f"unknown scheduler {scheduler!r} (one of {', '.join(SCHEDULERS)})")
+        self.scheduler = scheduler
+        self.check_connectivity = check_connectivity
+        reach = max(2, self.policy.radius)
+        self.world = WorldBatch.create(
+            shape,
+            terrain,
+            batch=batch,
+            seed=seed,
+            radius=(reach, reach),
+            initial_state=self.policy.initial_state,
+        )
+        self.rng = np.random.default_rng(seed if policy_seed is None else policy_seed)
+        self.rule_names: tuple[str, ...] = getattr(getattr(self.policy, "rules", None), "rule_names", ())
+        self.rule_counts = np.zeros((batch, len(self.rule_names)), dtype=np.int64)
+        self.log = np.zeros((batch, log_capacity, 4), dtype=np.int64)
+        self.policy_calls = 0
+        w = self.world
+        self._stamp = np.full(w.cells.shape, -1, dtype=np.int64)
+        self._pass_id = 0
+        self.policy.reset()
+
+    @property
+    def rounds(self) -> int:
+        return int(self.world.stats[:, K.S_ROUNDS].min())
+
+    def run(self, rounds: int) -> None:
+        """Advance every world by ``rounds`` rounds."""
+        if rounds < 0:
+            raise ValueError(f"rounds must be >= 0, got {rounds}")
+        for _ in range(rounds):
+            self.round()
+
+    def _decide(self, b_idx: np.ndarray, i_idx: np.ndarray):
+        w, r = self.world, self.policy.radius
+        obs = np.empty((len(b_idx), 2 * r + 1, 2 * r + 1), dtype=np.uint8)
+        legal = np.empty(len(b_idx), dtype=np.int64)
+        gather_neighbourhoods(w.cells, w.pos, w.x0, w.y0, b_idx, i_idx, r, obs, legal)
+        decision = self.policy.act(obs, legal, self.rng)
+        self.policy_calls += 1
+        moves = np.asarray(decision.moves, dtype=np.int64)
+        new_states = np.asarray(decision.new_states, dtype=np.int64)
+        if moves.shape != (len(b_idx),) or new_states.shape != (len(b_idx),):
+            raise ValueError(
+                f"policy {self.policy.name} returned moves {moves.shape} / states {new_states.shape} "
+                f"for {len(b_idx)} modules"
+            )
+        bad = (moves < 0) | (moves >= len(DIRECTIONS))
+        if bad.any():
+            m = int(np.argmax(bad))
+            raise ValueError(
+                f"policy {self.policy.name} chose move {moves[m]} for module {i_idx[m]}: not in 0..8"
+            )
+        if ((new_states < -1) | (new_states >= self.policy.num_states)).any():
+            raise ValueError(
+                f"policy {self.policy.name} chose a state outside 0..{self.policy.num_states - 1}"
+            )
+        if decision.rules is not None and len(self.rule_names):
+            np.add.at(self.rule_counts, (b_idx[decision.rules >= 0], decision.rules[decision.rules >= 0]), 1)
+        return moves, new_states
+
+    def round(self) -> None:
+        """One round for every world."""
+        w = self.world
+        n, batch = w.modules, w.batch
+        rnd = self.rounds + 1
+        acted = np.zeros(batch, dtype=np.int64)
+        if self.scheduler == "sync":
+            b_idx = np.repeat(np.arange(batch), n)
+            i_idx = np.tile(np.arange(n), batch)
+            moves, new_states = self._decide(b_idx, i_idx)
+            acted[:] = ((moves != 0) | (new_states >= 0)).reshape(batch, n).sum(axis=1)
+            dead = acted == 0
+            K.execute_actions(
+                w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, self.log,
+                moves.reshape(batch, n), new_states.reshape(batch, n), w.tmap, w.terrain.x_min,
+                w.terrain.y_min, w.radius_x, w.radius_y, self.check_connectivity,
+            )  # fmt: skip
+            for b in np.flatnonzero(dead & (w.stats[:, K.S_DEADLOCK] < 0)):
+                w.stats[b, K.S_DEADLOCK] = w.stats[b, K.S_ROUNDS]
+        else:
+            turns = np.empty((batch, n), dtype=np.int64)
+            draw_turns(w.rng, n, SCHEDULERS[self.scheduler], turns)
+            done = np.zeros((batch, n), dtype=np.bool_)
+            decision_at = np.zeros((batch, n), dtype=np.int64)
+            seen = np.zeros((batch, n), dtype=np.int64)
+            while True:
+                wb, wt = np.nonzero(~done)
+                if len(wb) == 0:
+                    break
+                decision_at[wb, wt] = np.arange(len(wb))
+                moves, new_states = self._decide(wb, turns[wb, wt])
+                self._pass_id += 1
+                speculative_pass(
+                    w.cells, w.pos, w.state, w.stats, w.x0, w.y0, turns, done, decision_at, moves, new_states,
+                    self.policy.radius, self._stamp, self._pass_id, seen, self.log, acted, rnd,
+                )  # fmt: skip
+            candidate = np.ones(batch, dtype=np.bool_)
+            if self.scheduler == "async":
+                candidate = (acted == 0) & self._nothing_applies()
+            finish_round(
+                w.cells, w.pos, w.state, w.x0, w.y0, w.stats, w.tmap, w.terrain.x_min, w.terrain.y_min,
+                w.radius_x, w.radius_y, self.check_connectivity, acted, candidate,
+            )  # fmt: skip
+        if w.handle_growth():
+            self._stamp = np.full(w.cells.shape, -1, dtype=np.int64)
+
+    def _nothing_applies(self) -> np.ndarray:
+        """Per world: would no module act if asked now? (Only asked of deterministic policies.)"""
+        w = self.world
+        if not self.policy.deterministic:
+            return np.zeros(w.batch, dtype=np.bool_)
+        b_idx = np.repeat(np.arange(w.batch), w.modules)
+        i_idx = np.tile(np.arange(w.modules), w.batch)
+        r = self.policy.radius
+        obs = np.empty((len(b_idx), 2 * r + 1, 2 * r + 1), dtype=np.uint8)
+        legal = np.empty(len(b_idx), dtype=np.int64)
+        gather_neighbourhoods(w.cells, w.pos, w.x0, w.y0, b_idx, i_idx, r, obs, legal)
+        d = self.policy.act(obs, legal, self.rng)
+        acts = ((np.asarray(d.moves) != 0) | (np.asarray(d.new_states) >= 0)).reshape(w.batch, w.modules)
+        return ~acts.any(axis=1)
+
+    def logged_moves(self, b: int = 0) -> np.ndarray:
+        """(M, 4) rows (round, turn, module, direction) for world b, in execution order."""
+        return self.log[b, : min(self.world.stats[b, K.S_LOGGED], self.log.shape[1])]
+
+    def summary(self, b: int = 0) -> RunSummary:
+        return summarize(self.world, b, self.rule_names, self.rule_counts)
+
+    def summaries(self) -> list[RunSummary]:
+        return [self.summary(b) for b in range(self.world.batch)]
+
+
+__all__ = ["PolicyRunner", "gather_neighbourhoods", "neighbourhoods", "MODULE"]
