@@ -103,7 +103,6 @@ def speculative_pass(
     marked, so later turns that could observe them, or be observed by them, wait as well:
     the order of every pair of interacting turns is kept, and only commuting ones are swapped.
     """
-    depth = stamp.shape[1]
     height = stamp.shape[2]
     width = stamp.shape[3]
     for b in nb.prange(turns.shape[0]):
