@@ -2,7 +2,7 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-EXTRAS ?= test,plots
+EXTRAS ?= test,plots,rl
 STAMP := $(VENV)/.installed-$(EXTRAS)
 
 .PHONY: run test lint bench clean

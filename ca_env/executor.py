@@ -93,6 +93,7 @@ def speculative_pass(
     log,
     acted,
     rnd,
+    executed,
 ):
     """Walk each world's remaining turns in order, executing those whose decision is still valid.
 
@@ -129,6 +130,7 @@ def speculative_pass(
                 continue
             done[b, t] = True
             m = decision_at[b, t]
+            executed[m] = True
             d = moves[m]
             s = new_states[m]
             if d == 0 and s < 0:
@@ -245,9 +247,13 @@ class PolicyRunner:
             raise ValueError(
                 f"policy {self.policy.name} chose a state outside 0..{self.policy.num_states - 1}"
             )
-        if decision.rules is not None and len(self.rule_names):
-            np.add.at(self.rule_counts, (b_idx[decision.rules >= 0], decision.rules[decision.rules >= 0]), 1)
-        return moves, new_states
+        return moves, new_states, decision.rules
+
+    def _count_rules(self, b_idx: np.ndarray, rules: np.ndarray | None, executed: np.ndarray) -> None:
+        """Moves per rule, for rule-set policies: only decisions that were carried out count."""
+        if rules is not None and len(self.rule_names):
+            fired = executed & (rules >= 0)
+            np.add.at(self.rule_counts, (b_idx[fired], rules[fired]), 1)
 
     def round(self) -> None:
         """One round for every world."""
@@ -258,7 +264,8 @@ class PolicyRunner:
         if self.scheduler == "sync":
             b_idx = np.repeat(np.arange(batch), n)
             i_idx = np.tile(np.arange(n), batch)
-            moves, new_states = self._decide(b_idx, i_idx)
+            moves, new_states, rules = self._decide(b_idx, i_idx)
+            self._count_rules(b_idx, rules, np.ones(len(b_idx), dtype=np.bool_))
             acted[:] = ((moves != 0) | (new_states >= 0)).reshape(batch, n).sum(axis=1)
             dead = acted == 0
             K.execute_actions(
@@ -279,12 +286,14 @@ class PolicyRunner:
                 if len(wb) == 0:
                     break
                 decision_at[wb, wt] = np.arange(len(wb))
-                moves, new_states = self._decide(wb, turns[wb, wt])
+                moves, new_states, rules = self._decide(wb, turns[wb, wt])
+                executed = np.zeros(len(wb), dtype=np.bool_)
                 self._pass_id += 1
                 speculative_pass(
                     w.cells, w.pos, w.state, w.stats, w.x0, w.y0, turns, done, decision_at, moves, new_states,
-                    self.policy.radius, self._stamp, self._pass_id, seen, self.log, acted, rnd,
+                    self.policy.radius, self._stamp, self._pass_id, seen, self.log, acted, rnd, executed,
                 )  # fmt: skip
+                self._count_rules(wb, rules, executed)
             candidate = np.ones(batch, dtype=np.bool_)
             if self.scheduler == "async":
                 candidate = (acted == 0) & self._nothing_applies()
