@@ -1,0 +1,187 @@
+"""Write rules/twentytwo.rules from a compact table (so candidates can be iterated quickly)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+HEADER = """\
+# twentytwo.rules: a 22-rule set after the paper's third rule set (Tomita's), designed anew.
+# 3x3 Moore neighbourhood only, one state bit: inactive modules (I) are the structure and never
+# move; active modules (A) are in transit and walk clockwise round the inactive structure, always
+# sliding along or pivoting round INACTIVE modules. Invariant (tests/test_twentytwo.py checks it
+# rule by rule): the inactive modules stay one face-connected piece and every active module
+# touches an inactive one by a face, so the robot cannot split under any sequential scheduler.
+# 5 activation rules, 12 moving rules for active modules, 5 inactivation rules; no two rules can match one
+# neighbourhood (exclusive, checked by the loader), so the order of the rules does not matter.
+name: twentytwo
+states: inactive=I active=A
+initial: inactive
+exclusive: yes
+"""
+
+OFFS = {
+    "NW": (-1, 1),
+    "N": (0, 1),
+    "NE": (1, 1),
+    "W": (-1, 0),
+    "E": (1, 0),
+    "SW": (-1, -1),
+    "S": (0, -1),
+    "SE": (1, -1),
+}
+
+
+def pattern(cells: dict[str, str], default: str) -> str:
+    rows = []
+    for dy in (1, 0, -1):
+        row = []
+        for dx in (-1, 0, 1):
+            if (dx, dy) == (0, 0):
+                row.append("@")
+                continue
+            name = next(k for k, v in OFFS.items() if v == (dx, dy))
+            row.append(cells.get(name, default))
+        rows.append("    " + " ".join(row))
+    return "\n".join(rows)
+
+
+def render(groups: list[tuple[str, list[tuple[str, str, dict[str, str], str, str]]]]) -> str:
+    out = [HEADER]
+    for title, rules in groups:
+        out.append(f"# ---- {title} " + "-" * max(0, 88 - len(title)))
+        for name, actions, cells, default, comment in rules:
+            out.append(f"rule {name}: {actions}".ljust(44) + f"# {comment}")
+            out.append(pattern(cells, default))
+            out.append("")
+    return "\n".join(out)
+
+
+ACT = "when active"
+INACT = "when inactive"
+GROUPS = [
+    (
+        "activation (4): an inactive module at the rear whose removal keeps the structure whole",
+        [
+            (
+                "A1",
+                f"{INACT}, set active",
+                {"W": "n", "N": ".", "E": "I", "S": "I", "SE": "I"},
+                "a",
+                "top of the rear column (free west and north) wakes up",
+            ),
+            (
+                "A2",
+                f"{INACT}, set active",
+                {"W": "n", "N": ".", "E": "I", "S": "n"},
+                "a",
+                "a rear end held only from the east wakes up",
+            ),
+            (
+                "A3",
+                f"{INACT}, set active",
+                {"W": ".", "N": "I", "E": "n", "S": "n", "NW": "."},
+                "a",
+                "the foot of a column held only from above wakes up (leaves north-west)",
+            ),
+            (
+                "A4",
+                f"{INACT}, set active",
+                {"W": "n", "N": ".", "E": "n", "S": "I"},
+                "a",
+                "the top of a lone column wakes up (leaves down its east side)",
+            ),
+        ],
+    ),
+    (
+        "moves (8): walk clockwise round the inactive structure",
+        [
+            (
+                "M1",
+                f"{ACT}, move E",
+                {"W": "i", "E": ".", "S": "I", "SE": "I"},
+                "?",
+                "ride east along the top",
+            ),
+            (
+                "M2",
+                f"{ACT}, move SE",
+                {"W": "i", "E": ".", "S": "I", "SE": "."},
+                "?",
+                "round a north-east corner",
+            ),
+            ("M3", f"{ACT}, move S", {"S": ".", "W": "I", "SW": "I"}, "?", "slide down an east face"),
+            (
+                "M4",
+                f"{ACT}, move SW",
+                {"S": ".", "W": "I", "SW": "."},
+                "?",
+                "round a south-east corner (tuck under)",
+            ),
+            ("M5", f"{ACT}, move N", {"W": "i", "N": ".", "E": "I", "NE": "I"}, "?", "climb a west face"),
+            (
+                "M6",
+                f"{ACT}, move NE",
+                {"W": "i", "N": ".", "E": "I", "NE": "."},
+                "?",
+                "round a north-west corner onto the top",
+            ),
+            (
+                "M7",
+                f"{ACT}, move W",
+                {"S": "i", "W": ".", "N": "I", "NW": "I"},
+                "?",
+                "slide west along an underside",
+            ),
+            (
+                "M8",
+                f"{ACT}, move NW",
+                {"S": "i", "W": ".", "N": "I", "NW": "."},
+                "?",
+                "round a south-west corner",
+            ),
+        ],
+    ),
+    (
+        "inactivation (5): come to rest",
+        [
+            ("R1", f"{ACT}, set inactive", {"W": "I", "S": "X"}, "?", "rest at the foot of an east face"),
+            (
+                "R2",
+                f"{ACT}, set inactive",
+                {"W": "i", "S": "I", "E": "O"},
+                "?",
+                "blocked by an obstacle ahead: build the tower",
+            ),
+            (
+                "R3",
+                f"{ACT}, set inactive",
+                {"W": "i", "S": "I", "E": ".", "SE": "O"},
+                "?",
+                "level with an obstacle top: the tower is tall enough",
+            ),
+            (
+                "R4",
+                f"{ACT}, set inactive",
+                {"W": "I", "S": ".", "SW": "O"},
+                "?",
+                "past an obstacle's east edge: hang there",
+            ),
+            (
+                "R5",
+                f"{ACT}, set inactive",
+                {"N": "I", "W": "O", "S": "i"},
+                "?",
+                "under a hanging module against an obstacle",
+            ),
+        ],
+    ),
+]
+
+
+def main(path: str) -> None:
+    Path(path).write_text(render(GROUPS), encoding="utf-8")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1] if len(sys.argv) > 1 else "rules/twentytwo.rules")

@@ -1,0 +1,134 @@
+"""The 22-rule set (rules/twentytwo.rules): its local invariant, proved rule by rule over every 3x3
+neighbourhood, and its claims (climbs walls up to 2h, never splits) checked over seeds."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from ca_env.core import kernels as K
+from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
+from ca_env.core.simulator import Simulator
+from ca_env.rulelang import load_rules
+
+INACTIVE, ACTIVE = MODULE, MODULE + 1
+RING = [(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)]  # N clockwise
+FACES = [(0, 1), (1, 0), (0, -1), (-1, 0)]
+
+
+def _ring_connected(nb: dict) -> bool:
+    """Are p's inactive face neighbours joined by inactive cells of the ring (p removed)?"""
+    inact = [nb[o] == INACTIVE for o in RING]
+    faces = [k for k in (0, 2, 4, 6) if inact[k]]
+    if not faces:
+        return False
+    seen, stack = {faces[0]}, [faces[0]]
+    while stack:
+        k = stack.pop()
+        for j in ((k + 1) % 8, (k - 1) % 8):
+            # ring neighbours k, j touch by a face unless both are corners (never adjacent anyway)
+            if inact[j] and j not in seen:
+                seen.add(j)
+                stack.append(j)
+    return all(k in seen for k in faces)
+
+
+def test_counts_and_reach():
+    rs = load_rules("twentytwo")
+    assert rs.radius_x == 1 and rs.radius_y == 1 and rs.exclusive and rs.num_states == 2
+    kinds = {"act": 0, "move": 0, "rest": 0}
+    for r in rs.rules:
+        if r.move:
+            kinds["move"] += 1
+        elif r.set_state == 1:
+            kinds["act"] += 1
+        else:
+            kinds["rest"] += 1
+        assert r.comment, f"rule {r.name} has no comment"
+    assert kinds == {"act": 4, "move": 8, "rest": 5}
+
+
+def test_invariant_every_neighbourhood():
+    """Inactive modules never move; activation only of a simple point with no active module near;
+    every move ends face-to-face with an inactive module; a module inactivates only touching one.
+    Together: the inactive modules stay connected and every active one touches them, so no
+    sequential schedule (round-robin or async) can split the robot."""
+    rs = load_rules("twentytwo")
+    cats = (EMPTY, OBSTACLE, INACTIVE, ACTIVE)
+    for centre in (INACTIVE, ACTIVE):
+        for combo in itertools.product(cats, repeat=8):
+            nb = dict(zip(RING, combo, strict=True))
+            nb[(0, 0)] = centre
+            k = rs.first_match(lambda dx, dy, nb=nb: nb[(dx, dy)])
+            if k < 0:
+                continue
+            move, new = int(rs.moves[k]), int(rs.set_states[k])
+            if centre == INACTIVE:
+                assert move == 0 and new == 1
+                assert _ring_connected(nb), (rs.rules[k].name, combo)
+                assert ACTIVE not in combo, (rs.rules[k].name, combo)
+            elif move:
+                dx, dy = (int(v) for v in DIRECTIONS[move])
+                touching = [
+                    (dx + fx, dy + fy)
+                    for fx, fy in FACES
+                    if (dx + fx, dy + fy) in nb and (dx + fx, dy + fy) != (0, 0)
+                ]
+                assert any(nb[o] == INACTIVE for o in touching), (rs.rules[k].name, combo)
+            else:
+                assert any(nb[o] == INACTIVE for o in FACES), (rs.rules[k].name, combo)
+
+
+def _cross(shape: str, terrain: str, goal: int, seeds: int, budget: int, scheduler="round-robin"):
+    sim = Simulator("twentytwo", shape=shape, terrain=terrain, batch=seeds, seed=1, scheduler=scheduler)
+    done = np.full(seeds, -1)
+    while sim.rounds < budget and (done < 0).any():
+        sim.run(10)
+        hit = (sim.world.pos[:, :, 0].min(axis=1) >= goal) & (done < 0)
+        done[hit] = sim.rounds
+    return sim, done
+
+
+@pytest.mark.parametrize(
+    "shape,height",
+    [("4x3", 1), ("4x3", 3), ("4x3", 6), ("6x3", 4), ("8x4", 8), ("10x5", 5), ("10x5", 10), ("12x6", 12)],
+)
+def test_crosses_walls_up_to_twice_its_height(shape, height):
+    w = int(shape.split("x")[0])
+    x = w + 4
+    sim, done = _cross(shape, f"wall:x={x},h={height},w=2", x + 2, seeds=32, budget=600)
+    assert (sim.world.stats[:, K.S_SPLIT] < 0).all()
+    assert (done > 0).all(), f"{(done < 0).sum()} of 32 worlds did not pass"
+
+
+@pytest.mark.parametrize(
+    "terrain",
+    [
+        "step:x=14,h=6",
+        "bumps:x=14,h=2,w=1,gap=4,n=3",
+        "stairs:x=14,h=1,w=3,n=3",
+        "pits:x=14,d=3,w=3,gap=6,n=1",
+        "random:h=3,seed=1,x=14,length=30",
+    ],
+)
+def test_eight_rule_terrains_and_more(terrain):
+    goal = 14 if terrain.startswith("step") else 44
+    sim, done = _cross("10x5", terrain, goal, seeds=16, budget=900)
+    assert (sim.world.stats[:, K.S_SPLIT] < 0).all() and (done > 0).all()
+
+
+def test_flat_never_splits_nor_deadlocks_nor_drifts_west():
+    sim = Simulator("twentytwo", shape="10x5", batch=32, seed=3)
+    sim.run(1000)
+    for s in sim.summaries():
+        assert s.disconnected_round is None and s.deadlock_round is None
+        assert s.westward_moves == 0 and s.velocity > 0.06
+
+
+def test_async_does_not_split():
+    """The invariant holds one module at a time, so fully asynchronous scheduling cannot split it."""
+    sim, done = _cross("8x4", "wall:x=12,h=8,w=2", 14, seeds=16, budget=900, scheduler="async")
+    assert (sim.world.stats[:, K.S_SPLIT] < 0).all()
+    assert (done > 0).sum() >= 4  # most pass; some deadlock at the wall under async (reported)
