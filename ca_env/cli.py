@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
 EXIT_USAGE = 2
 
@@ -99,8 +100,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+class _OneLineErrorParser(argparse.ArgumentParser):
+    """argparse prints the whole usage block before an error; we promise one line."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"ca-env: error: {self.prog}: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ca-env", description=__doc__.splitlines()[0])
+    parser = _OneLineErrorParser(prog="ca-env", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     add_simulate_parser(sub)
     for name in _EXTRA_COMMANDS:
