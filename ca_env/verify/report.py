@@ -1,0 +1,271 @@
+"""Verdicts and counterexample traces from an exploration."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ca_env.core.geometry import DIRECTION_NAMES, DIRECTIONS
+from ca_env.core.world import Shape, parse_shape
+from ca_env.render import frame_ranges, render_ascii, render_rgb, save_gif
+from ca_env.rulelang import RuleSet, load_rules
+from ca_env.terrain import Terrain, parse_terrain
+from ca_env.verify.explore import _IDLE, Exploration, Explorer
+from ca_env.verify.graph import find_non_progress_cycle
+
+HOLDS = "holds"
+VIOLATED = "violated"
+UNKNOWN_BOUND = "unknown (bound reached)"
+UNKNOWN_INEXACT = "unknown (counterexample passes an over-approximated step)"
+PROPERTIES = ("safety", "deadlock_free", "progress")
+
+
+@dataclass
+class Step:
+    """One transition of a trace, in world coordinates, with the module's id."""
+
+    module: int
+    rule: str  # rule name, or "-" for a round-robin turn where no rule fires
+    move: str  # direction name ("stay" for a state change or an idle turn)
+    at: tuple[int, int]
+    round_end: bool  # this turn completed a round-robin round
+    positions: np.ndarray  # (N, 2) after the step, indexed by module id
+    states: np.ndarray  # (N,) after the step
+
+
+@dataclass
+class Trace:
+    """Shortest path from the start to a bad state, or to a bad cycle (then ``cycle_start``)."""
+
+    property: str
+    description: str
+    start_positions: np.ndarray
+    start_states: np.ndarray
+    steps: list[Step]
+    cycle_start: int | None = None  # steps[cycle_start:] is the cycle
+
+    def as_dict(self) -> dict:
+        return {
+            "property": self.property,
+            "description": self.description,
+            "cycle_start": self.cycle_start,
+            "steps": [
+                {
+                    "module": s.module,
+                    "rule": s.rule,
+                    "move": s.move,
+                    "at": list(s.at),
+                    "round_end": s.round_end,
+                }
+                for s in self.steps
+            ],
+        }
+
+
+@dataclass
+class VerifyResult:
+    rules: str
+    shape: str
+    terrain: str
+    scheduler: str
+    states: int
+    transitions: int
+    complete: bool
+    exact: bool  # no over-approximated step was needed (see Explorer.successors)
+    verdicts: dict[str, str]
+    seconds: float
+    states_per_second: float
+    bytes_per_state: float
+    traces: dict[str, Trace] = field(default_factory=dict)
+    terrain_obj: Terrain | None = field(default=None, repr=False)
+
+    @property
+    def all_hold(self) -> bool:
+        return all(v == HOLDS for v in self.verdicts.values())
+
+    @property
+    def any_violated(self) -> bool:
+        return any(v == VIOLATED for v in self.verdicts.values())
+
+    def as_dict(self) -> dict:
+        return {
+            "rules": self.rules,
+            "shape": self.shape,
+            "terrain": self.terrain,
+            "scheduler": self.scheduler,
+            "states": self.states,
+            "transitions": self.transitions,
+            "complete": self.complete,
+            "exact": self.exact,
+            **self.verdicts,
+            "seconds": round(self.seconds, 3),
+            "states_per_second": round(self.states_per_second),
+            "bytes_per_state": round(self.bytes_per_state, 1),
+            "counterexamples": {k: t.as_dict() for k, t in self.traces.items()},
+        }
+
+
+def verify(
+    rules: RuleSet | str | Path,
+    shape: str | Shape,
+    terrain: str | Terrain = "flat",
+    scheduler: str = "round-robin",
+    max_states: int | None = None,
+) -> VerifyResult:
+    """Explore every schedule and judge safety, deadlock freedom and progress separately."""
+    rule_set = rules if isinstance(rules, RuleSet) else load_rules(rules)
+    shp = parse_shape(shape) if not isinstance(shape, Shape) else shape
+    ter = parse_terrain(terrain) if isinstance(terrain, str) else terrain
+    explorer = Explorer(rule_set, shp, ter, scheduler)
+    t0 = time.perf_counter()
+    ex = explorer.explore(max_states)
+    depth = _depths(ex)
+    cycle = find_non_progress_cycle(
+        ex.num_states,
+        np.frombuffer(ex.edge_src, np.int64),
+        np.frombuffer(ex.edge_dst, np.int64),
+        np.frombuffer(ex.edge_dx, np.int8),
+        depth,
+    )
+    seconds = time.perf_counter() - t0
+    undecided = UNKNOWN_BOUND if not ex.complete else None
+    exact_tree = np.frombuffer(ex.via_exact, np.int8)
+    exact_edge = np.frombuffer(ex.edge_exact, np.int8)
+    inexact: set[str] = set()
+    traces: dict[str, Trace] = {}
+    verdicts: dict[str, str] = {}
+    if ex.split_states:
+        bad = min(ex.split_states, key=lambda s: depth[s])
+        traces["safety"] = _trace(explorer, ex, ex.path_to(bad), [], "safety", "the robot splits")
+        if not exact_tree[ex.path_to(bad)].all():
+            inexact.add("safety")
+    if ex.deadlock_states:
+        bad = min(ex.deadlock_states, key=lambda s: depth[s])
+        what = "a whole round in which no rule fires" if explorer.round_robin else "no rule applies anywhere"
+        traces["deadlock_free"] = _trace(explorer, ex, ex.path_to(bad), [], "deadlock_free", what)
+        if not exact_tree[ex.path_to(bad)].all():
+            inexact.add("deadlock_free")
+    if cycle is not None:
+        src = np.frombuffer(ex.edge_src, np.int64)
+        total = int(np.frombuffer(ex.edge_dx, np.int8)[cycle].sum())
+        head = int(src[cycle[0]])
+        if not (exact_tree[ex.path_to(head)].all() and exact_edge[cycle].all()):
+            inexact.add("progress")
+        traces["progress"] = _trace(
+            explorer,
+            ex,
+            ex.path_to(head),
+            cycle,
+            "progress",
+            f"a cycle of {len(cycle)} steps whose total x displacement is {total} (<= 0)",
+        )
+    for prop in PROPERTIES:
+        if prop in traces:
+            verdicts[prop] = UNKNOWN_INEXACT if prop in inexact else VIOLATED
+        else:
+            verdicts[prop] = undecided or HOLDS
+    return VerifyResult(
+        rules=rule_set.name,
+        shape=str(shp),
+        terrain=ter.spec,
+        scheduler=scheduler,
+        states=ex.num_states,
+        transitions=ex.num_transitions,
+        complete=ex.complete,
+        exact=bool(exact_edge.all()),
+        verdicts=verdicts,
+        seconds=seconds,
+        states_per_second=ex.num_states / max(ex.seconds, 1e-9),
+        bytes_per_state=ex.bytes_per_state,
+        traces=traces,
+        terrain_obj=ter,
+    )
+
+
+def _depths(ex: Exploration) -> np.ndarray:
+    """BFS depth of every state (parents come before children in BFS order)."""
+    parent = np.frombuffer(ex.parent, np.int64)
+    depth = np.zeros(len(parent), np.int64)
+    for i in range(1, len(parent)):  # BFS order: the parent's depth is already known
+        depth[i] = depth[parent[i]] + 1
+    return depth
+
+
+def _transition(explorer: Explorer, key_from: int, key_to: int) -> tuple[int, int]:
+    """(acting frame bit, rule) of one transition, re-derived from the successor function."""
+    for succ, _dx, p, k, _split, _exact in explorer.successors(key_from):
+        if succ == key_to:
+            return p, k
+    raise AssertionError("edge not produced by the successor function")  # pragma: no cover
+
+
+def _trace(
+    explorer: Explorer, ex: Exploration, path: list[int], cycle_edges: list[int], prop: str, what: str
+) -> Trace:
+    """Replay a path (and a cycle) in world coordinates, keeping module ids."""
+    shape = explorer.shape
+    n = shape.modules
+    pos = np.array([(i % shape.width, i // shape.width) for i in range(n)], np.int64)
+    states = np.full(n, explorer.rules.initial_state, np.uint8)
+    start_pos, start_states = pos.copy(), states.copy()
+    pairs = [(path[i], path[i + 1]) for i in range(len(path) - 1)]
+    dst = np.frombuffer(ex.edge_dst, np.int64)
+    src = np.frombuffer(ex.edge_src, np.int64)
+    pairs += [(int(src[e]), int(dst[e])) for e in cycle_edges]
+    steps: list[Step] = []
+    for u, v in pairs:
+        p, k = _transition(explorer, ex.keys[u], ex.keys[v])
+        fx0 = int(pos[:, 0].min()) - explorer.pad
+        xr, y = explorer.cell_of(p)
+        at = (fx0 + xr, y)
+        hit = np.nonzero((pos[:, 0] == at[0]) & (pos[:, 1] == at[1]))[0]
+        assert len(hit) == 1, f"no module at {at} in the replay"
+        module = int(hit[0])
+        if k == _IDLE:
+            rule_name, move = "-", "stay"
+        else:
+            rule = explorer.rules.rules[k]
+            rule_name, move = rule.name, DIRECTION_NAMES[rule.move]
+            pos[module] += DIRECTIONS[rule.move]
+            if rule.set_state >= 0:
+                states[module] = rule.set_state
+        _, proc, _ = explorer.unpack(ex.keys[v])
+        round_end = explorer.round_robin and proc == 0
+        steps.append(Step(module, rule_name, move, at, round_end, pos.copy(), states.copy()))
+    return Trace(
+        prop, what, start_pos, start_states, steps, len(pairs) - len(cycle_edges) if cycle_edges else None
+    )
+
+
+def format_trace(trace: Trace, terrain: Terrain, idle_lines: bool = True) -> str:
+    """ASCII frames: the start, then one frame per move, each headed by module and rule."""
+    ranges = frame_ranges([trace.start_positions, *[s.positions for s in trace.steps]], terrain)
+    lines = [f"counterexample to {trace.property}: {trace.description}", "start:"]
+    lines.append(render_ascii(trace.start_positions, trace.start_states, terrain, *ranges))
+    rnd = 1
+    round_robin = any(s.round_end or s.rule == "-" for s in trace.steps)
+    for i, s in enumerate(trace.steps):
+        when = f"round {rnd}, step {i + 1}" if round_robin else f"step {i + 1}"
+        if trace.cycle_start is not None and i == trace.cycle_start:
+            lines.append("== the cycle starts here (it returns to this state, up to translation) ==")
+        if s.rule == "-":
+            if idle_lines:
+                lines.append(f"{when}: module {s.module} at {s.at} acts, no rule applies")
+        else:
+            lines.append(f"{when}: module {s.module} at {s.at} fires {s.rule} (move {s.move})")
+            lines.append(render_ascii(s.positions, s.states, terrain, *ranges))
+        if s.round_end:
+            rnd += 1
+            lines.append(f"-- end of round {rnd - 1} --")
+    return "\n".join(lines)
+
+
+def save_trace_gif(trace: Trace, terrain: Terrain, path: str | Path) -> None:
+    frames_src = [(trace.start_positions, trace.start_states)]
+    frames_src += [(s.positions, s.states) for s in trace.steps if s.rule != "-"]
+    xr, yr = frame_ranges([p for p, _ in frames_src], terrain)
+    frames = [render_rgb(p, s, terrain, cell_px=12, x_range=xr, y_range=yr) for p, s in frames_src]
+    save_gif(frames, path, fps=4)
