@@ -1,0 +1,138 @@
+"""Agent-steps per second of the env views, with PettingZoo's pursuit as a yardstick.
+
+    .venv/bin/python benchmarks/bench_env.py [--seconds 3] [--json]
+
+* ParallelEnv, dict API, 10x5 = 50 modules, random legal actions (masks read from the obs dicts).
+* VecEnv (SB3), 64 worlds x 50 modules = 3200 slots, random legal actions from ``action_masks()``;
+  on the calling thread (the default) and on numba's thread team (``parallel=True``, whose speed
+  depends on ``OMP_WAIT_POLICY`` and on what else runs on the cores: run it with and without
+  ``OMP_WAIT_POLICY=passive``).
+* ``pettingzoo.sisl.pursuit_v5`` parallel API (8 pursuers; v4 is deprecated in pettingzoo 1.27),
+  uniformly random actions; needs pygame and scipy (``pip install 'pettingzoo[sisl]'``).
+
+An agent-step is one agent's action executed; every figure is measured in this one process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+
+import numpy as np
+
+import ca_env
+
+
+def _masked_random(masks: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    scores = rng.random(masks.shape, dtype=np.float32) * masks
+    scores[:, 0] += 1e-6  # stay is always legal
+    return scores.argmax(axis=1)
+
+
+def _timed(step, seconds: float, warmup: int = 20) -> tuple[int, float]:
+    """Run ``step() -> agent-steps`` for about ``seconds``; return (agent-steps, elapsed)."""
+    for _ in range(warmup):
+        step()
+    total, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(10):
+            total += step()
+    return total, time.perf_counter() - start
+
+
+def bench_parallel(seconds: float) -> float:
+    env = ca_env.make("ca_env/Locomotion-v0", shape="10x5", max_cycles=500)
+    rng = np.random.default_rng(0)
+    state = {"obs": env.reset(seed=0)[0]}
+
+    def step() -> int:
+        if not env.agents:
+            state["obs"] = env.reset()[0]
+        agents = env.agents
+        obs = state["obs"]
+        masks = np.stack([obs[a]["action_mask"] for a in agents])
+        actions = dict(zip(agents, _masked_random(masks, rng).tolist(), strict=True))
+        state["obs"] = env.step(actions)[0]
+        return len(agents)
+
+    n, dt = _timed(step, seconds)
+    return n / dt
+
+
+def bench_vec(seconds: float, worlds: int = 64, parallel: bool = False) -> float:
+    venv = ca_env.make_vec(
+        "ca_env/Locomotion-v0", shape="10x5", num_worlds=worlds, seed=0, max_cycles=500, parallel=parallel
+    )
+    venv.reset()
+    rng = np.random.default_rng(0)
+
+    def step() -> int:
+        venv.step(_masked_random(venv.action_masks(), rng))
+        return venv.num_envs
+
+    n, dt = _timed(step, seconds)
+    return n / dt
+
+
+def bench_pursuit(seconds: float) -> float | str:
+    try:
+        from pettingzoo.sisl import pursuit_v5
+    except ImportError as err:  # pygame / scipy missing
+        return f"not installed ({err})"
+    env = pursuit_v5.parallel_env()
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    n_actions = env.action_space(env.possible_agents[0]).n
+
+    def step() -> int:
+        if not env.agents:
+            env.reset()
+        agents = env.agents
+        env.step(dict(zip(agents, rng.integers(0, n_actions, len(agents)).tolist(), strict=True)))
+        return len(agents)
+
+    n, dt = _timed(step, seconds, warmup=5)
+    return n / dt
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per env")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args()
+    import numba
+
+    results = {
+        "parallel_env_10x5": bench_parallel(args.seconds),
+        "vec_env_64x50": bench_vec(args.seconds),
+        "vec_env_64x50_threads": bench_vec(args.seconds, parallel=True),
+        "pursuit_v5": bench_pursuit(args.seconds),
+    }
+    meta = {
+        "numba_threads": numba.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
+        "cpu_count": os.cpu_count(),
+        "load_average": os.getloadavg(),
+        "machine": platform.processor() or platform.machine(),
+    }
+    if args.json:
+        print(json.dumps({"agent_steps_per_s": results, **meta}))
+        return
+    for name, value in results.items():
+        text = f"{value:>14,.0f}" if isinstance(value, float) else f"  {value}"
+        print(f"{name:<22} agent-steps/s {text}")
+    pursuit = results["pursuit_v5"]
+    if isinstance(pursuit, float):
+        print(f"ParallelEnv / pursuit per agent-step: {results['parallel_env_10x5'] / pursuit:.1f}x")
+    print(f"VecEnv target 1,000,000: {'met' if results['vec_env_64x50'] >= 1e6 else 'NOT met'}")
+    print(
+        f"numba threads {meta['numba_threads']} (OMP_WAIT_POLICY {meta['omp_wait_policy']}), "
+        f"cpus {meta['cpu_count']}, load average {tuple(round(x, 2) for x in meta['load_average'])}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""A stable-baselines3 VecEnv straight over the batched core: B worlds x N modules = B*N slots.
+
+Parameter sharing the way SB3 wants it: every module of every world is one slot, with its own
+observation and action, and the reward of its world's team. No SuperSuit: the known breakages
+of that route (no ``seed``, truncation reported as termination, no ``action_masks``) are what
+this class gets right (``shared/design/ecosystem.md``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnv
+
+from ca_env.envs.batched import EnvConfig, LatticeBatch
+from ca_env.envs.parallel import InvalidActionError, SeedStream
+from ca_env.envs.rendering import WorldPainter, check_render_mode
+
+
+class LatticeVecEnv(VecEnv):
+    """B lattice worlds as ``num_envs = B * N`` SB3 slots; slot ``b * N + i`` is module i of world b.
+
+    * Observation per slot: the module's one-hot neighbourhood flattened, ``Box(0, 1, (C*k*k,), int8)``
+      (the same numbers as the ParallelEnv's ``observation``, ``ravel()``-ed).
+    * Action per slot: ``Discrete(9 * num_states)``; ``env_method("action_masks")`` gives the
+      (num_envs, 9S) legal masks for sb3-contrib's MaskablePPO. Masked-out actions run as "stay".
+    * Reward per slot: its world's team reward for the round (see the ParallelEnv docstring).
+    * Episode ends: every world truncates at ``max_cycles`` rounds (all together, since they
+      start together) and, with ``terminate_on_split``, terminates on its own when it splits.
+      A finished world resets at once; its slots' infos carry ``terminal_observation``,
+      ``TimeLimit.truncated`` and the world's ``metrics``.
+    * ``seed(s)`` takes effect at the next ``reset()``: world b then uses the stream of (s, b),
+      the same one a ``Simulator(..., batch=B, seed=s)`` gives world b.
+    * ``parallel=False`` (the default) steps the worlds on the calling thread; ``True`` uses
+      numba's thread team. On this 2-core box, shared with other work, one thread gave about
+      2.8M agent-steps/s and the thread team 0.4M with OpenMP's default spinning wait, 3.2M with
+      ``OMP_WAIT_POLICY=passive`` set before start-up (``benchmarks/bench_env.py``).
+    """
+
+    def __init__(
+        self,
+        num_worlds: int = 64,
+        seed: int = 0,
+        max_cycles: int = 500,
+        render_mode: str | None = None,
+        parallel: bool = False,
+        **config: Any,
+    ) -> None:
+        if int(num_worlds) < 1:
+            raise ValueError(f"num_worlds must be >= 1, got {num_worlds}")
+        if int(max_cycles) < 1:
+            raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
+        self.config = EnvConfig(**config).validated()
+        self.max_cycles = int(max_cycles)
+        self.render_mode = check_render_mode(render_mode)
+        self.num_worlds = int(num_worlds)
+        self._seeds_stream = SeedStream()
+        self._pending_seed: int | None = int(seed)
+        self.lattice = LatticeBatch(self.config, batch=self.num_worlds, seed=int(seed), parallel=parallel)
+        self.modules = self.lattice.world.modules
+        self._painter = WorldPainter()
+        obs_space = spaces.Box(0, 1, (int(np.prod(self.config.obs_shape)),), dtype=np.int8)
+        super().__init__(self.num_worlds * self.modules, obs_space, spaces.Discrete(self.config.num_actions))
+        self._actions: np.ndarray | None = None
+        self._observe()
+
+    # ----------------------------------------------------------------- helpers
+    def _observe(self) -> np.ndarray:
+        obs, self._mask, self._legal = self.lattice.observe()
+        return obs.reshape(self.num_envs, -1)
+
+    def _slot_name(self, slot: int) -> str:
+        return f"slot {slot} (world {slot // self.modules}, module_{slot % self.modules})"
+
+    # ----------------------------------------------------------------- VecEnv API
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
+        self._pending_seed = None if seed is None else int(seed)
+        return [seed] * self.num_envs
+
+    def reset(self) -> np.ndarray:
+        self.lattice.reset(self._seeds_stream.next(self._pending_seed))
+        self._pending_seed = None
+        self._reset_seeds()
+        self._reset_options()
+        return self._observe()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        arr = np.asarray(actions)
+        if arr.shape == (self.num_envs, 1):
+            arr = arr[:, 0]
+        if arr.shape != (self.num_envs,):
+            raise InvalidActionError(
+                f"actions must have shape ({self.num_envs},) = {self.num_worlds} worlds x {self.modules} modules, got {arr.shape}"
+            )
+        if arr.dtype.kind not in "iu":
+            if arr.dtype.kind != "f" or not np.array_equal(arr, np.round(arr)):
+                k = int(np.argmax(arr != np.round(arr))) if arr.dtype.kind == "f" else 0
+                raise InvalidActionError(
+                    f"action {arr[k].item()!r} for {self._slot_name(k)} is not an integer"
+                )
+        arr = arr.astype(np.int64, copy=False)
+        bad = (arr < 0) | (arr >= self.config.num_actions)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise InvalidActionError(
+                f"action {arr[k].item()!r} for {self._slot_name(k)} is outside Discrete({self.config.num_actions})"
+            )
+        self._actions = arr.reshape(self.num_worlds, self.modules)
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async(); call step(actions)")
+        lat, n = self.lattice, self.modules
+        obs, self._mask, self._legal, rewards, terminated, _ = lat.step(self._actions, self._legal)
+        obs = obs.reshape(self.num_envs, -1)
+        self._actions = None
+        truncated = (lat.rounds() >= self.max_cycles) & ~terminated
+        done = terminated | truncated
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        if done.any():
+            terminal = obs.copy()
+            for b in np.flatnonzero(done):  # loop over finished worlds, not modules
+                metrics = lat.metrics(int(b))
+                trunc = bool(truncated[b])
+                for slot in range(b * n, (b + 1) * n):
+                    infos[slot] = {
+                        "terminal_observation": terminal[slot],
+                        "TimeLimit.truncated": trunc,
+                        "metrics": metrics,
+                    }
+            lat.reset_worlds(done)
+            obs = self._observe()
+        return (
+            obs,
+            np.repeat(rewards.astype(np.float32), n),
+            np.repeat(done, n),
+            infos,
+        )
+
+    def action_masks(self) -> np.ndarray:
+        """(num_envs, 9S) bool: the legal actions of every slot now."""
+        return self._mask.reshape(self.num_envs, -1).view(np.bool_)  # 0/1 int8 read as bool, no copy
+
+    def close(self) -> None:
+        self._painter.close()
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        value = getattr(self, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        idx = list(self._get_indices(indices))
+        if method_name == "action_masks":
+            masks = self.action_masks()
+            return list(masks[idx])
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result for _ in idx]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [self._painter.frame(self.lattice, 0)]
+
+    def render(self, mode: str | None = None) -> np.ndarray | None:
+        """World 0: an RGB frame (rgb_array), or text printed to stdout (human/ansi)."""
+        mode = mode or self.render_mode
+        if mode == "rgb_array":
+            return self._painter.frame(self.lattice, 0)
+        if mode in ("human", "ansi"):
+            print(self._painter.text(self.lattice, 0), end="\n\n")
+        return None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_painter"] = WorldPainter(self._painter.cell_px)
+        return state
