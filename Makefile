@@ -14,18 +14,22 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $@
 
 run: $(STAMP)  ## the main job: benchmark the reference policies, write the leaderboard and pictures
-	$(BIN)/ca-env simulate --rules five --shape 10x5 --rounds 1000 --json
+	$(BIN)/ca-env bench run --suite v0
+	$(BIN)/ca-env bench show --suite v0
 
+# Two pytest workers on two cores: each runs numba single-threaded, and OpenMP threads sleep
+# rather than spin while they wait (spinning teams on shared cores lose most of their time).
 test: $(STAMP)  ## the test suite (lint first: it is cheap)
 	$(BIN)/ruff check ca_env tests train baselines
-	$(BIN)/python -m pytest -q -n 2
+	OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/python -m pytest -q -n 2
 
 lint: $(STAMP)
 	$(BIN)/ruff check ca_env tests train baselines
 	$(BIN)/ruff format --check ca_env tests train baselines
 
 bench: $(STAMP)  ## speed figures of the simulator core
-	$(BIN)/python benchmarks/bench_core.py
+	OMP_WAIT_POLICY=passive $(BIN)/python benchmarks/bench_core.py
+	OMP_WAIT_POLICY=passive $(BIN)/python benchmarks/bench_env.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info

@@ -17,7 +17,9 @@ import sys
 import time
 from pathlib import Path
 
-import numba
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")  # before numba starts its OpenMP team
+
+import numba  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
