@@ -1,0 +1,185 @@
+"""``ca-env bench run|show|report``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+
+from ca_env.cli import CliError
+
+DEFAULT_DB = "leaderboard/results.sqlite"
+DEFAULT_OUT = "leaderboard"
+
+
+def add_bench_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "bench",
+        help="benchmark policies on a versioned suite and write the leaderboard",
+        description="Benchmark policies on a versioned task suite (results in SQLite) and rank them.",
+    )
+    bsub = p.add_subparsers(dest="bench_command", required=True)
+
+    run = bsub.add_parser("run", help="evaluate the cells not stored yet, then write the leaderboard")
+    run.add_argument("--suite", default="v0", help="suite version (default v0)")
+    run.add_argument(
+        "--policy",
+        action="append",
+        metavar="NAME|PATH",
+        help="five, eight, twentytwo, switch, random, stay, a .rules file or a checkpoint; "
+        "repeat for several (default: every reference policy present)",
+    )
+    run.add_argument("--tasks", nargs="+", metavar="TASK", help="only these tasks of the suite")
+    run.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
+    run.add_argument("--out", default=DEFAULT_OUT, help=f"leaderboard directory (default {DEFAULT_OUT})")
+    run.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
+    run.add_argument("--rerun", action="store_true", help="re-evaluate cells already stored")
+    run.add_argument("--no-report", action="store_true", help="store results only; write no leaderboard")
+    run.add_argument("--no-gifs", action="store_true", help="skip the per-task GIFs")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+    run.set_defaults(handler=cmd_run)
+
+    show = bsub.add_parser("show", help="print the ranked table from the database")
+    show.add_argument("--suite", default="v0")
+    show.add_argument("--db", default=DEFAULT_DB)
+    show.add_argument("--json", action="store_true", help="print the board as one JSON object")
+    show.set_defaults(handler=cmd_show)
+
+    report = bsub.add_parser("report", help="rewrite the leaderboard files from the database")
+    report.add_argument("--suite", default="v0")
+    report.add_argument("--db", default=DEFAULT_DB)
+    report.add_argument("--out", default=DEFAULT_OUT)
+    report.add_argument("--no-gifs", action="store_true")
+    report.set_defaults(handler=cmd_report)
+
+
+def _suite(version: str):
+    from ca_env.bench.suite import get_suite
+
+    try:
+        return get_suite(version)
+    except KeyError as exc:
+        raise CliError(exc.args[0]) from None
+
+
+def _open(db: str, readonly: bool):
+    from ca_env.bench.store import DatabaseError, ResultStore
+
+    try:
+        return ResultStore(db, readonly=readonly)
+    except DatabaseError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    parts = ["ca-env", "bench", "run", "--suite", args.suite]
+    for p in args.policy or []:
+        parts += ["--policy", p]
+    if args.tasks:
+        parts += ["--tasks", *args.tasks]
+    return shlex.join(parts)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    import os
+
+    from ca_env.bench.evaluate import available_reference_policies
+    from ca_env.bench.report import build_board, format_table, write_report
+    from ca_env.bench.runner import run_suite
+    from ca_env.bench.store import DatabaseError
+
+    suite = _suite(args.suite)
+    policies = list(dict.fromkeys(args.policy or available_reference_policies()))
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if workers < 1:
+        raise CliError(f"--workers must be >= 1, got {workers}")
+    store = _open(args.db, readonly=False)
+    try:
+        start = time.perf_counter()
+        try:
+            counts = run_suite(
+                suite,
+                store,
+                policies,
+                args.tasks,
+                workers=workers,
+                rerun=args.rerun,
+                progress=not args.no_progress,
+            )
+        except DatabaseError as exc:
+            raise CliError(str(exc)) from None
+        except KeyError as exc:
+            raise CliError(exc.args[0]) from None
+        elapsed = time.perf_counter() - start
+        print(
+            f"suite {suite.version}: {counts['evaluated']} cells evaluated, {counts['skipped']} already stored "
+            f"({elapsed:.1f} s, {workers} workers) -> {args.db}",
+            file=sys.stderr,
+        )
+        board = build_board(suite, store.rows(suite.version))
+    finally:
+        store.close()
+    if not args.no_report:
+        files = write_report(board, args.out, _command_line(args), gifs=not args.no_gifs)
+        print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
+    print(format_table(board))
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from ca_env.bench.report import build_board, format_table
+    from ca_env.bench.store import DatabaseError
+
+    suite = _suite(args.suite)
+    with _open(args.db, readonly=True) as store:
+        try:
+            store.check_suite(suite.version, suite.hash)
+        except DatabaseError as exc:
+            raise CliError(str(exc)) from None
+        rows = store.rows(suite.version)
+        board = build_board(suite, rows)
+    _warn_stale(rows)
+    if args.json:
+        print(json.dumps(board.as_json(), sort_keys=True))
+    else:
+        print(format_table(board))
+    return 0
+
+
+def _warn_stale(rows: list[dict]) -> None:
+    """Say on stderr which policies changed since their rows were evaluated."""
+    from ca_env.bench.evaluate import policy_digest
+
+    current: dict[str, str | None] = {}
+    stale: dict[str, int] = {}
+    for r in rows:
+        p = r["policy"]
+        if p not in current:
+            try:
+                current[p] = policy_digest(p)
+            except Exception:  # noqa: BLE001 - a policy file that is gone cannot be checked
+                current[p] = None
+        if current[p] is not None and current[p] != r["policy_digest"]:
+            stale[p] = stale.get(p, 0) + 1
+    for p, n in stale.items():
+        print(
+            f"ca-env: warning: {n} rows of {p!r} come from another version of it; "
+            "`ca-env bench run` re-evaluates them",
+            file=sys.stderr,
+        )
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from ca_env.bench.report import build_board, write_report
+
+    suite = _suite(args.suite)
+    with _open(args.db, readonly=True) as store:
+        board = build_board(suite, store.rows(suite.version))
+    files = write_report(
+        board, Path(args.out), f"ca-env bench run --suite {suite.version}", gifs=not args.no_gifs
+    )
+    print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
+    return 0

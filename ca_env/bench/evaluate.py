@@ -1,0 +1,188 @@
+"""One evaluation protocol for every policy: random round-robin, fixed seed, fixed rounds.
+
+:func:`evaluate` takes any :class:`ca_env.policies.Policy` and dispatches:
+
+* :class:`~ca_env.policies.RulePolicy` -> the compiled :class:`~ca_env.core.simulator.Simulator`
+  (the fast path; identical semantics to the executor, see ``tests/test_bench.py``);
+* anything else -> :class:`ca_env.executor.PolicyRunner` (the paper's exact semantics: each
+  module observes at its own turn under random round-robin).
+
+Both are stepped one round at a time so the trace has every round's centroid, westmost column
+and connectivity (a Python loop over rounds, never over modules).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.resources
+import importlib.util
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ca_env.bench.scoring import CellMetrics, Trace, measure
+from ca_env.bench.suite import Task
+from ca_env.core import kernels as K
+from ca_env.policies import Policy, RulePolicy, make_policy
+
+SCHEDULER = "round-robin"
+
+#: the policies on the board from the start, in this order; those whose file is missing are skipped
+REFERENCE_POLICIES = ("five", "eight", "twentytwo", "switch", "random", "stay")
+
+
+def available_reference_policies() -> list[str]:
+    """The reference policies whose definitions exist in this checkout."""
+    out = []
+    for spec in REFERENCE_POLICIES:
+        if spec in ("five", "eight", "twentytwo"):
+            if not importlib.resources.files("ca_env.rulesets").joinpath(f"{spec}.rules").is_file():
+                continue
+        elif spec == "switch" and _switch_factory() is None:
+            continue
+        out.append(spec)
+    return out
+
+
+def _switch_factory() -> Any:
+    """The rule-set switcher's policy class, when ``ca_env.switching`` provides one."""
+    if importlib.util.find_spec("ca_env.switching") is None:
+        return None
+    import ca_env.switching as switching
+
+    for attr in ("make_switch_policy", "SwitchingPolicy", "SwitchPolicy"):
+        if hasattr(switching, attr):
+            return getattr(switching, attr)
+    return None
+
+
+def resolve_policy(spec: str) -> Policy:
+    """A policy from a leaderboard spec: a reference name, a rule file or a checkpoint path."""
+    if spec == "switch":
+        factory = _switch_factory()
+        if factory is None:
+            raise ValueError("policy 'switch': ca_env.switching provides no switching policy yet")
+        return factory()
+    return make_policy(spec)
+
+
+def policy_digest(spec: str) -> str:
+    """Hash of what defines the policy (rule text, checkpoint bytes), so stale rows are noticed."""
+    h = hashlib.sha256(spec.encode())
+    path = Path(spec)
+    if path.is_file():
+        h.update(path.read_bytes())
+    else:
+        rules = importlib.resources.files("ca_env.rulesets").joinpath(f"{spec}.rules")
+        if rules.is_file():
+            h.update(rules.read_bytes())
+        elif spec == "switch":
+            for name in ("eight.rules", "twentytwo.rules"):
+                h.update(importlib.resources.files("ca_env.rulesets").joinpath(name).read_bytes())
+            found = importlib.util.find_spec("ca_env.switching")
+            if found is not None and found.origin:
+                h.update(Path(found.origin).read_bytes())
+        else:
+            policy = resolve_policy(spec)
+            h.update(f"{type(policy).__module__}.{type(policy).__qualname__}".encode())
+    return h.hexdigest()[:16]
+
+
+@dataclass
+class Evaluation:
+    metrics: CellMetrics
+    evaluator: str  # "simulator" or "policy-runner"
+    snapshots: list[tuple[np.ndarray, np.ndarray]]  # (pos, state) copies, when asked for
+    terrain: Any  # the Terrain the run used (for pictures)
+
+
+def uses_fast_path(policy: Policy) -> bool:
+    """A plain rule set (act() not overridden) runs on the compiled Simulator."""
+    return isinstance(policy, RulePolicy) and type(policy).act is RulePolicy.act
+
+
+def _make_driver(policy: Policy, task: Task, seed: int) -> tuple[Any, str]:
+    """An object with ``.run(rounds)`` and ``.world`` that plays the task with this policy."""
+    if uses_fast_path(policy):
+        from ca_env.core.simulator import Simulator
+
+        sim = Simulator(
+            policy.rules, shape=task.shape, terrain=task.resolved_terrain(), scheduler=SCHEDULER, seed=seed
+        )
+        return sim, "simulator"
+    from ca_env.executor import PolicyRunner
+
+    runner = PolicyRunner(
+        policy,
+        shape=task.shape,
+        terrain=task.resolved_terrain(),
+        scheduler=SCHEDULER,
+        seed=seed,
+        check_connectivity=True,
+        policy_seed=seed,
+    )
+    return runner, "policy-runner"
+
+
+@contextmanager
+def _single_numba_thread() -> Iterator[None]:
+    """One world per run: numba's thread pool only adds wake-up latency to every per-round call
+    (measured 140 us -> 45 us a round on a loaded 2-core machine), so run single-threaded."""
+    import numba
+
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
+def evaluate(policy: Policy, task: Task, seed: int, snapshot_every: int = 0) -> Evaluation:
+    """Play ``task`` for its fixed rounds with ``policy`` under random round-robin from ``seed``.
+
+    ``snapshot_every > 0`` also keeps (positions, states) at the start and every that many rounds
+    (and after the last), for GIFs.
+    """
+    with _single_numba_thread():
+        return _evaluate(policy, task, seed, snapshot_every)
+
+
+def _evaluate(policy: Policy, task: Task, seed: int, snapshot_every: int) -> Evaluation:
+    driver, evaluator = _make_driver(policy, task, seed)
+    world = driver.world
+    rounds = task.rounds
+    n = world.modules
+    centroid = np.empty(rounds, dtype=np.float64)
+    min_x = np.empty(rounds, dtype=np.int64)
+    comps = np.empty(rounds, dtype=np.int64)
+    largest = np.empty(rounds, dtype=np.int64)
+    start = float(world.start_sum_x[0]) / n
+    snapshots = [(world.pos[0].copy(), world.state[0].copy())] if snapshot_every > 0 else []
+    for r in range(rounds):
+        driver.run(1)
+        world = driver.world  # a runner may replace arrays when the window grows
+        stats = world.stats[0]
+        centroid[r] = stats[K.S_SUM_X] / n
+        min_x[r] = world.pos[0, :, 0].min()
+        comps[r] = stats[K.S_COMPONENTS]
+        largest[r] = stats[K.S_LARGEST]
+        if snapshot_every > 0 and ((r + 1) % snapshot_every == 0 or r + 1 == rounds):
+            snapshots.append((world.pos[0].copy(), world.state[0].copy()))
+    stats = world.stats[0]
+    deadlock = int(stats[K.S_DEADLOCK])
+    trace = Trace(
+        start_centroid_x=start,
+        centroid_x=centroid,
+        min_x=min_x,
+        components=comps,
+        largest=largest,
+        modules=n,
+        deadlock_round=None if deadlock < 0 else deadlock,
+        moves=int(stats[K.S_MOVES]),
+    )
+    return Evaluation(measure(trace, task.pass_x), evaluator, snapshots, world.terrain)

@@ -1,0 +1,179 @@
+"""Run a suite: every (policy, task, seed) cell not yet stored, in parallel processes.
+
+Workers evaluate cells and return plain dicts; the parent alone writes SQLite, one committed
+row per finished cell, so killing the run at any moment keeps every finished cell and a rerun
+continues with the rest.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import platform
+import subprocess
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from ca_env.bench.evaluate import SCHEDULER, evaluate, policy_digest, resolve_policy, uses_fast_path
+from ca_env.bench.store import ResultStore
+from ca_env.bench.suite import Suite
+from ca_env.core.world import parse_shape
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True)
+class Cell:
+    policy: str
+    task: str
+    seed: int
+
+
+def git_commit() -> str:
+    """``git rev-parse HEAD`` of the checkout the package runs from, or "unknown"."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    commit = out.stdout.strip()
+    return commit if out.returncode == 0 and commit else "unknown"
+
+
+def hardware() -> str:
+    """CPU model, core count and OS, e.g. 'Intel(R) Xeon(R) ... x2, Linux-6.1-x86_64'."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu} x{os.cpu_count()}, {platform.platform(terse=True)}"
+
+
+def evaluate_cell(suite: Suite, cell: Cell) -> dict[str, Any]:
+    """Evaluate one cell and return its row (without commit, hardware and date)."""
+    task = suite.task(cell.task)
+    start = time.perf_counter()
+    policy = resolve_policy(cell.policy)
+    result = evaluate(policy, task, cell.seed)
+    m = result.metrics
+    return {
+        "policy": cell.policy,
+        "suite": suite.version,
+        "suite_hash": suite.hash,
+        "task": task.name,
+        "env_id": task.env_id,
+        "task_kwargs": json.dumps(task.kwargs, sort_keys=True),
+        "seed": cell.seed,
+        "rounds": m.rounds,
+        "modules": m.modules,
+        "velocity": m.velocity,
+        "displacement": m.displacement,
+        "passed": int(m.passed),
+        "pass_round": m.pass_round,
+        "connected_share": m.connected_share,
+        "splits": m.splits,
+        "first_split_round": m.first_split_round,
+        "components_final": m.components_final,
+        "largest_final": m.largest_final,
+        "deadlock_round": m.deadlock_round,
+        "moves": m.moves,
+        "evaluator": result.evaluator,
+        "scheduler": SCHEDULER,
+        "wall_s": time.perf_counter() - start,
+    }
+
+
+def _worker(suite: Suite, cell: Cell) -> dict[str, Any]:
+    return evaluate_cell(suite, cell)
+
+
+def plan_cells(suite: Suite, policies: Sequence[str], tasks: Sequence[str] | None = None) -> list[Cell]:
+    """Every cell of the suite for these policies (tasks: all, or the names given, suite order)."""
+    names = [t.name for t in suite.tasks]
+    if tasks:
+        unknown = [t for t in tasks if t not in names]
+        if unknown:
+            raise KeyError(f"suite {suite.version} has no task {unknown[0]!r} (tasks: {', '.join(names)})")
+        names = [n for n in names if n in set(tasks)]
+    return [Cell(p, n, s) for n in names for p in policies for s in suite.task(n).seeds]
+
+
+def _cost(suite: Suite, cell: Cell, compiled: bool) -> float:
+    """Rough relative cost, to start the long cells first and keep the pool's tail short."""
+    task = suite.task(cell.task)
+    per_module_round = 1.0 if compiled else 50.0
+    return parse_shape(task.shape).modules * task.rounds * per_module_round
+
+
+def run_suite(
+    suite: Suite,
+    store: ResultStore,
+    policies: Sequence[str],
+    tasks: Sequence[str] | None = None,
+    workers: int = 1,
+    rerun: bool = False,
+    progress: bool = True,
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+) -> dict[str, int]:
+    """Evaluate the cells not stored yet (or stored for another policy digest) and store them.
+
+    Returns counts: ``planned``, ``skipped`` (already stored), ``evaluated``.
+    """
+    store.check_suite(suite.version, suite.hash)
+    digests = {p: policy_digest(p) for p in policies}
+    # fail early on a bad spec, before any worker starts
+    compiled = {p: uses_fast_path(resolve_policy(p)) for p in policies}
+    cells = plan_cells(suite, policies, tasks)
+    stored = store.stored_cells(suite.version)
+    todo = [c for c in cells if rerun or stored.get((c.policy, c.task, c.seed)) != digests[c.policy]]
+    common = {"git_commit": git_commit(), "hardware": hardware()}
+
+    def finish(row: dict[str, Any]) -> None:
+        row.update(common)
+        row["policy_digest"] = digests[row["policy"]]
+        row["date"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        store.write(row)
+        if on_row is not None:
+            on_row(row)
+
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc=f"bench {suite.version}", unit="cell", dynamic_ncols=True)
+    try:
+        if workers <= 1 or len(todo) <= 1:
+            for cell in todo:
+                finish(evaluate_cell(suite, cell))
+                if bar is not None:
+                    bar.update()
+        else:
+            ordered = sorted(todo, key=lambda c: -_cost(suite, c, compiled[c.policy]))
+            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+                pending = {pool.submit(_worker, suite, c) for c in ordered}
+                try:
+                    while pending:
+                        done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                        for fut in done:
+                            finish(fut.result())
+                            if bar is not None:
+                                bar.update()
+                except BaseException:
+                    for fut in pending:
+                        fut.cancel()
+                    raise
+    finally:
+        if bar is not None:
+            bar.close()
+    return {"planned": len(cells), "skipped": len(cells) - len(todo), "evaluated": len(todo)}

@@ -1,0 +1,210 @@
+"""Versioned benchmark suites: each task is an env id plus fixed kwargs and fixed seeds.
+
+A task is data (Jumanji/Gymnasium style): the env id it stands for, the kwargs that env takes
+(``shape``, ``terrain`` spec, ``scheduler``, ``max_cycles`` = the rounds played), the seeds every policy is scored on, and the two
+numbers the score needs (``pass_x``: the column the whole robot must reach for an obstacle to
+count as passed; ``v_ref``: the reference speed ``1 / (3h + 1)`` of a caterpillar of that height).
+
+Changing any task changes the suite's hash (:func:`suite_hash`); the rule is then to add a new
+suite version (``v1``) rather than edit ``v0``: the results database refuses to mix rows of one
+version whose task hashes differ.
+
+Version history:
+* ``v0``: 14 tasks: flat ground at 4 sizes, bumps of heights 1-4 and walls of heights 5 and 10
+  for a 10x5 robot, rough terrain, a mixed course, 5 stacked layers flat and over bumps.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ca_env.core.world import parse_shape
+
+COURSES_DIR = Path(__file__).with_name("courses")
+_MAP_PREFIX = "map:courses/"
+
+ENV_LOCOMOTION = "ca_env/Locomotion-v0"
+ENV_OBSTACLES = "ca_env/Obstacles-v0"
+ENV_LAYERS = "ca_env/Layers-v0"
+
+
+@dataclass(frozen=True)
+class Task:
+    """One benchmark task: an environment configuration, its seeds and its scoring constants."""
+
+    name: str
+    env_id: str
+    kwargs: dict[str, Any]  # the env's kwargs: shape, terrain spec, scheduler, max_cycles (= rounds)
+    seeds: tuple[int, ...]
+    pass_x: int | None  # obstacle passed once every module has x >= pass_x; None: no obstacle
+    v_ref: float  # reference velocity for normalising (caterpillar speed 1/(3h+1))
+    description: str = field(default="", compare=False)
+
+    @property
+    def shape(self) -> str:
+        return str(self.kwargs["shape"])
+
+    @property
+    def rounds(self) -> int:
+        return int(self.kwargs["max_cycles"])
+
+    @property
+    def terrain_spec(self) -> str:
+        """The terrain spec as stored (course maps relative to the package)."""
+        return str(self.kwargs["terrain"])
+
+    def resolved_terrain(self) -> str:
+        """A spec ``parse_terrain`` can read here: course maps become absolute paths."""
+        spec = self.terrain_spec
+        if spec.startswith(_MAP_PREFIX):
+            return "map:" + str(COURSES_DIR / spec[len(_MAP_PREFIX) :])
+        return spec
+
+    def env_kwargs(self) -> dict[str, Any]:
+        """kwargs for ``ca_env.make(self.env_id, **kwargs)``: the task as an environment."""
+        return {**self.kwargs, "terrain": self.resolved_terrain()}
+
+    def definition(self) -> dict[str, Any]:
+        """Everything that defines the task (what the suite hash covers)."""
+        d: dict[str, Any] = {
+            "name": self.name,
+            "env_id": self.env_id,
+            "kwargs": self.kwargs,
+            "seeds": list(self.seeds),
+            "pass_x": self.pass_x,
+            "v_ref": round(self.v_ref, 12),
+        }
+        spec = self.terrain_spec
+        if spec.startswith(_MAP_PREFIX):
+            text = (COURSES_DIR / spec[len(_MAP_PREFIX) :]).read_bytes()
+            d["map_sha256"] = hashlib.sha256(text).hexdigest()
+        return d
+
+
+@dataclass(frozen=True)
+class Suite:
+    version: str
+    tasks: tuple[Task, ...]
+
+    def task(self, name: str) -> Task:
+        for t in self.tasks:
+            if t.name == name:
+                return t
+        known = ", ".join(t.name for t in self.tasks)
+        raise KeyError(f"suite {self.version} has no task {name!r} (tasks: {known})")
+
+    @property
+    def hash(self) -> str:
+        return suite_hash(self)
+
+
+def suite_hash(suite: Suite) -> str:
+    """16 hex digits of SHA-256 over the canonical JSON of every task definition."""
+    blob = json.dumps([t.definition() for t in suite.tasks], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(f"{suite.version}\n{blob}".encode()).hexdigest()[:16]
+
+
+def caterpillar_speed(shape: str) -> float:
+    """``1 / (3h + 1)``: the 5-rule set's speed on wide flat arrays of height h (rules.md)."""
+    return 1.0 / (3 * parse_shape(shape).height + 1)
+
+
+def _task(
+    name: str,
+    env_id: str,
+    shape: str,
+    terrain: str,
+    rounds: int,
+    pass_x: int | None,
+    description: str,
+    seeds: tuple[int, ...] = (0, 1, 2),
+) -> Task:
+    return Task(
+        name=name,
+        env_id=env_id,
+        kwargs={"shape": shape, "terrain": terrain, "scheduler": "round-robin", "max_cycles": rounds},
+        seeds=seeds,
+        pass_x=pass_x,
+        v_ref=caterpillar_speed(shape),
+        description=description,
+    )
+
+
+def _suite_v0() -> Suite:
+    tasks = [
+        _task("flat-3x2", ENV_LOCOMOTION, "3x2", "flat", 1000, None, "smallest robot the rules allow"),
+        _task("flat-6x3", ENV_LOCOMOTION, "6x3", "flat", 1000, None, "small robot"),
+        _task("flat-10x5", ENV_LOCOMOTION, "10x5", "flat", 1000, None, "the paper's robot"),
+        _task("flat-20x10", ENV_LOCOMOTION, "20x10", "flat", 1000, None, "large robot"),
+    ]
+    # bumps of height 1 .. h-1 for a 10x5 robot: two blocks 2 wide, 8 apart; passed at x = 24
+    for h in range(1, 5):
+        tasks.append(
+            _task(
+                f"bumps-h{h}",
+                ENV_OBSTACLES,
+                "10x5",
+                f"bumps:x=12,h={h},w=2,gap=8,n=2",
+                2000,
+                24,
+                f"two bumps of height {h} (robot height 5)",
+            )
+        )
+    for h in (5, 10):
+        tasks.append(
+            _task(
+                f"wall-h{h}",
+                ENV_OBSTACLES,
+                "10x5",
+                f"wall:x=12,h={h},w=2",
+                2000,
+                14,
+                f"a wall of height {h} (robot height 5)",
+            )
+        )
+    tasks += [
+        _task(
+            "rough-h4",
+            ENV_OBSTACLES,
+            "10x5",
+            "random:h=4,seed=0,x=12,length=30",
+            3000,
+            42,
+            "30 columns of random height 0-4",
+        ),
+        _task(
+            "mixed",
+            ENV_OBSTACLES,
+            "10x5",
+            _MAP_PREFIX + "mixed-v0.map",
+            3000,
+            41,
+            "bump, pit, stairs and drop, spike (courses/mixed-v0.map)",
+        ),
+        _task("layers-10x5x5", ENV_LAYERS, "10x5x5", "flat", 1000, None, "5 stacked layers (paper Fig. 4)"),
+        _task(
+            "layers-10x5x5-bumps",
+            ENV_LAYERS,
+            "10x5x5",
+            "bumps:x=12,h=2,w=2,gap=8,n=2",
+            2000,
+            24,
+            "5 stacked layers over bumps of height 2",
+        ),
+    ]
+    return Suite("v0", tuple(tasks))
+
+
+#: suite version -> Suite. Never edit a released suite: add the next version.
+SUITES: dict[str, Suite] = {"v0": _suite_v0()}
+
+
+def get_suite(version: str) -> Suite:
+    try:
+        return SUITES[version]
+    except KeyError:
+        raise KeyError(f"unknown suite {version!r} (suites: {', '.join(SUITES)})") from None
