@@ -472,60 +472,30 @@ def run_rule_rounds(
         while stats[b, S_ROUNDS] < target_rounds:
             rnd = stats[b, S_ROUNDS] + 1
             matched = 0
-            if scheduler == SCHED_ROUND_ROBIN:
-                for i in range(n):
-                    order[i] = i
-                rng_permute(s, order)
+            if scheduler != SCHED_SYNC:
+                # the round's turns: a fresh permutation, or n uniform draws (async); drawing
+                # them up front gives the same stream as drawing turn by turn
+                if scheduler == SCHED_ROUND_ROBIN:
+                    for i in range(n):
+                        order[i] = i
+                    rng_permute(s, order)
+                else:
+                    for step in range(n):
+                        order[step] = rng_bounded(s, n)
                 for step in range(n):
                     i = order[step]
                     k = _fire(
-                        cells,
-                        pos,
-                        state,
-                        stats,
-                        x0,
-                        y0,
-                        b,
-                        i,
-                        forbid,
-                        moves,
-                        set_states,
-                        rx,
-                        ry,
-                        bits,
-                        rule_counts,
-                        moves_only,
-                    )
+                        cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, bits,
+                        rule_counts, moves_only,
+                    )  # fmt: skip
                     if k >= 0:
                         matched += 1
                         _log(log, stats, b, rnd, step, i, k)
-                deadlocked = matched == 0
-            elif scheduler == SCHED_ASYNC:
-                for step in range(n):
-                    i = rng_bounded(s, n)
-                    k = _fire(
-                        cells,
-                        pos,
-                        state,
-                        stats,
-                        x0,
-                        y0,
-                        b,
-                        i,
-                        forbid,
-                        moves,
-                        set_states,
-                        rx,
-                        ry,
-                        bits,
-                        rule_counts,
-                        moves_only,
-                    )
-                    if k >= 0:
-                        matched += 1
-                        _log(log, stats, b, rnd, step, i, k)
-                deadlocked = matched == 0 and not _any_rule_applies(
-                    cells, pos, x0, y0, b, forbid, rx, ry, bits
+                # under round-robin every module was tried on the current state; async may
+                # have missed the modules that could still act
+                deadlocked = matched == 0 and (
+                    scheduler == SCHED_ROUND_ROBIN
+                    or not _any_rule_applies(cells, pos, x0, y0, b, forbid, rx, ry, bits)
                 )
             else:
                 # synchronous: every module decides on the same snapshot, then moves run in a
