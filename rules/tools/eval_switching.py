@@ -1,22 +1,32 @@
-"""Compare the 8-rule set, the 22-rule set and SwitchingPolicy on one mixed course (PolicyRunner).
+"""Compare the 8-rule set, the 22-rule set and SwitchingPolicy (all on PolicyRunner, random round-robin).
 
-.venv/bin/python rules/tools/eval_switching.py --shape 6x3 --seeds 16 --rounds 1500
+Courses, per robot shape (h = its height): ``mixed`` (flat, bumps of height h-1, a wall of height
+h+1; goal x >= 26) and the 8-rule set's own terrains, where it is competitive (bumps h-1, stairs,
+a pit). A world succeeds when every module stands at x >= goal within the budget; a world that
+split (ever) never succeeds. Then flat-ground velocity. "8-rule share": executed switcher
+decisions that were 8-rule moves.
+
+    .venv/bin/python rules/tools/eval_switching.py --shapes 6x3 --seeds 16 --rounds 1000
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import tempfile
+from dataclasses import dataclass
 
 import numpy as np
 
 from ca_env.core import kernels as K
+from ca_env.core.world import parse_shape
 from ca_env.executor import PolicyRunner
-from ca_env.policies import RulePolicy
+from ca_env.policies import Policy, RulePolicy
 from ca_env.switching import SwitchingPolicy
 
 
 def mixed_course(h: int) -> tuple[str, int]:
-    """Flat, then bumps of height h-1 at x=10..16, then a wall of height h+1 at x=24..25 (a map)."""
+    """Flat, then bumps of height h-1 at x=10, 13, 16, then a wall of height h+1 at x=24..25 (a map)."""
     cols = 40
     heights = [0] * cols
     for x in (10, 13, 16):
@@ -27,41 +37,132 @@ def mixed_course(h: int) -> tuple[str, int]:
     return "\n".join(rows), 26
 
 
-def run(policy, shape: str, terrain: str, goal: int, seeds: int, rounds: int, chunk: int = 10):
+def mixed_terrain(h: int, directory: str) -> tuple[str, int]:
+    """The mixed course written to a map file: (terrain spec, goal)."""
+    text, goal = mixed_course(h)
+    path = os.path.join(directory, f"mixed_h{h}.map")
+    with open(path, "w") as f:
+        f.write(text + "\n")
+    return f"map:{path}", goal
+
+
+def eight_courses(h: int) -> list[tuple[str, int]]:
+    """Terrains the 8-rule set crosses (heights below the robot's): (spec, goal)."""
+    b = max(1, h - 1)
+    return [
+        (f"bumps:x=10,h={b},w=1,gap=3,n=3", 24),
+        ("stairs:x=10,h=1,w=3,n=3", 24),
+        ("pits:x=10,d=1,w=2,gap=6,n=1", 20),
+    ]
+
+
+def policies() -> list[tuple[str, Policy]]:
+    return [
+        ("eight", RulePolicy("eight")),
+        ("twentytwo", RulePolicy("twentytwo")),
+        ("switch", SwitchingPolicy()),
+    ]
+
+
+@dataclass
+class Result:
+    success: int
+    worlds: int
+    median: float | None
+    worst: int | None
+    splits: int
+    deadlocks: int
+    share8: float | None  # fraction of executed decisions that were 8-rule moves (switcher only)
+
+
+def eight_share(runner: PolicyRunner) -> float | None:
+    names = runner.rule_names
+    if not any(n.startswith("8:") for n in names):
+        return None
+    counts = runner.rule_counts.sum(axis=0)
+    total = counts.sum()
+    eight = sum(int(c) for n, c in zip(names, counts, strict=True) if n.startswith("8:"))
+    return eight / total if total else 0.0
+
+
+def run_course(
+    policy: Policy, shape: str, terrain: str, goal: int, seeds: int, rounds: int, chunk: int = 5
+) -> Result:
+    """Success / rounds / splits over ``seeds`` worlds (checked every ``chunk`` rounds)."""
     runner = PolicyRunner(policy, shape=shape, terrain=terrain, batch=seeds, seed=0)
     w = runner.world
     done = np.full(seeds, -1)
     split = np.zeros(seeds, dtype=bool)
-    while runner.rounds < rounds and (done < 0).any():
+    while runner.rounds < rounds and ((done < 0) & ~split).any():
         runner.run(chunk)
         split |= w.stats[:, K.S_SPLIT] >= 0
         hit = (w.pos[:, :, 0].min(axis=1) >= goal) & (done < 0) & ~split
         done[hit] = runner.rounds
     ok = done >= 0
-    return int(ok.sum()), (float(np.median(done[ok])) if ok.any() else None), int(split.sum())
+    stuck = (w.stats[:, K.S_DEADLOCK] >= 0) & ~ok
+    return Result(
+        success=int(ok.sum()),
+        worlds=seeds,
+        median=float(np.median(done[ok])) if ok.any() else None,
+        worst=int(done[ok].max()) if ok.any() else None,
+        splits=int(split.sum()),
+        deadlocks=int(stuck.sum()),
+        share8=eight_share(runner),
+    )
+
+
+def flat_velocity(
+    policy: Policy, shape: str, seeds: int, rounds: int
+) -> tuple[float, float, int, float | None]:
+    """(mean velocity, min velocity, splits, 8-rule share) on flat ground."""
+    runner = PolicyRunner(policy, shape=shape, terrain="flat", batch=seeds, seed=0)
+    runner.run(rounds)
+    v = np.array([s.velocity for s in runner.summaries()])
+    splits = int((runner.world.stats[:, K.S_SPLIT] >= 0).sum())
+    return float(v.mean()), float(v.min()), splits, eight_share(runner)
+
+
+def _fmt(x: float | None, spec: str = ".0f") -> str:
+    return "-" if x is None else format(x, spec)
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--shape", default="6x3")
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--shapes", default="6x3", help="robot shapes, comma-separated (default 6x3)")
     p.add_argument("--seeds", type=int, default=16)
-    p.add_argument("--rounds", type=int, default=1500)
-    p.add_argument("--map", default="/tmp/mixed_course.txt")
+    p.add_argument("--rounds", type=int, default=1000, help="round budget per course")
+    p.add_argument("--no-eight-courses", action="store_true", help="only the mixed course")
+    p.add_argument("--flat-shape", default="10x5", help="shape for the flat velocity ('' to skip)")
+    p.add_argument("--flat-rounds", type=int, default=600)
+    p.add_argument("--flat-seeds", type=int, default=8)
     a = p.parse_args()
-    h = int(a.shape.split("x")[1])
-    text, goal = mixed_course(h)
-    with open(a.map, "w") as f:
-        f.write(text + "\n")
-    terrain = f"map:{a.map}"
-    print(f"course (goal x >= {goal}):\n{text}")
-    print("| policy | success | median rounds | splits |\n|---|---|---|---|")
-    for name, pol in (
-        ("eight", RulePolicy("eight")),
-        ("twentytwo", RulePolicy("twentytwo")),
-        ("switch", SwitchingPolicy()),
-    ):
-        ok, med, sp = run(pol, a.shape, terrain, goal, a.seeds, a.rounds)
-        print(f"| {name} | {ok}/{a.seeds} | {med if med is None else f'{med:.0f}'} | {sp} |", flush=True)
+    shapes = [s for s in a.shapes.split(",") if s]
+    for s in shapes:
+        parse_shape(s)  # clear error on a bad shape before anything runs
+    with tempfile.TemporaryDirectory() as tmp:
+        print(
+            "| robot | course | policy | success | median rounds | max rounds | splits | deadlocks | 8-rule share |"
+        )
+        print("|---|---|---|---|---|---|---|---|---|")
+        for shape in shapes:
+            h = parse_shape(shape).height
+            courses = [(f"mixed (flat, bumps h={max(1, h - 1)}, wall h={h + 1})", *mixed_terrain(h, tmp))]
+            if not a.no_eight_courses:
+                courses += [(spec, spec, goal) for spec, goal in eight_courses(h)]
+            for label, terrain, goal in courses:
+                for name, pol in policies():
+                    r = run_course(pol, shape, terrain, goal, a.seeds, a.rounds)
+                    print(
+                        f"| {shape} | {label} (goal x>={goal}) | {name} | {r.success}/{r.worlds} | {_fmt(r.median)} "
+                        f"| {_fmt(r.worst)} | {r.splits} | {r.deadlocks} | {_fmt(r.share8, '.2f')} |",
+                        flush=True,
+                    )
+    if a.flat_shape:
+        print(f"\nflat {a.flat_shape}, {a.flat_seeds} seeds x {a.flat_rounds} rounds:")
+        print("| policy | mean velocity | min velocity | splits | 8-rule share |\n|---|---|---|---|---|")
+        for name, pol in policies():
+            v, vmin, sp, share = flat_velocity(pol, a.flat_shape, a.flat_seeds, a.flat_rounds)
+            print(f"| {name} | {v:.4f} | {vmin:.4f} | {sp} | {_fmt(share, '.2f')} |", flush=True)
 
 
 if __name__ == "__main__":
