@@ -2,7 +2,7 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-EXTRAS ?= test,plots,rl
+EXTRAS ?= test,plots,rl,ray
 STAMP := $(VENV)/.installed-$(EXTRAS)
 
 .PHONY: run test lint bench clean
@@ -20,12 +20,12 @@ run: $(STAMP)  ## the main job: benchmark the reference policies, write the lead
 # Two pytest workers on two cores: each runs numba single-threaded, and OpenMP threads sleep
 # rather than spin while they wait (spinning teams on shared cores lose most of their time).
 test: $(STAMP)  ## the test suite (lint first: it is cheap)
-	$(BIN)/ruff check ca_env tests train baselines
+	$(BIN)/ruff check .
 	OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/python -m pytest -q -n 2
 
 lint: $(STAMP)
-	$(BIN)/ruff check ca_env tests train baselines
-	$(BIN)/ruff format --check ca_env tests train baselines
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
 
 bench: $(STAMP)  ## speed figures of the simulator core
 	OMP_WAIT_POLICY=passive $(BIN)/python benchmarks/bench_core.py
