@@ -267,7 +267,7 @@ class PolicyRunner:
             moves, new_states, rules = self._decide(b_idx, i_idx)
             self._count_rules(b_idx, rules, np.ones(len(b_idx), dtype=np.bool_))
             acted[:] = ((moves != 0) | (new_states >= 0)).reshape(batch, n).sum(axis=1)
-            dead = acted == 0
+            dead = (acted == 0) & self.policy.deterministic
             K.execute_actions(
                 w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, self.log,
                 moves.reshape(batch, n), new_states.reshape(batch, n), w.tmap, w.terrain.x_min,
@@ -294,7 +294,9 @@ class PolicyRunner:
                     self.policy.radius, self._stamp, self._pass_id, seen, self.log, acted, rnd, executed,
                 )  # fmt: skip
                 self._count_rules(wb, rules, executed)
-            candidate = np.ones(batch, dtype=np.bool_)
+            # a round in which nobody acted is a deadlock only for a deterministic policy
+            # (a sampled one may still act next round on the same lattice)
+            candidate = np.full(batch, self.policy.deterministic, dtype=np.bool_)
             if self.scheduler == "async":
                 candidate = (acted == 0) & self._nothing_applies()
             finish_round(

@@ -123,3 +123,13 @@ def make_policy(spec: str) -> Policy:
 
 #: file suffix -> loader, for policies stored in files other than ``.rules`` (checkpoints)
 POLICY_LOADERS: dict[str, object] = {}
+
+
+def _load_learned(path: str) -> Policy:
+    """Learned checkpoints (``train/``): imported on first use, torch is an optional extra."""
+    from ca_env.learned import load_learned_policy
+
+    return load_learned_policy(path)
+
+
+POLICY_LOADERS[".zip"] = _load_learned

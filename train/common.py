@@ -1,0 +1,549 @@
+"""What every training script shares: config -> CLI flags, run names, envs, checkpoints, evaluation.
+
+The scripts (``train/ppo.py``, ``train/maskable_ppo.py``, ``train/curriculum.py``) stay one file
+each in the cleanrl manner; only the plumbing that would otherwise be copied lives here.
+
+A checkpoint is the SB3 zip plus a member ``ca_env.json`` inside it (and the same JSON beside
+it as ``<name>.json``) holding the algorithm, the env kwargs the network was trained on and the
+whole training config, so :mod:`ca_env.learned` can rebuild the exact observation encoding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+import zipfile
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, TypeVar, get_type_hints
+
+import numpy as np
+
+# Spinning OpenMP workers lose most of their time on shared cores (see ca_env/envs/vec.py).
+os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+
+from ca_env.learned import CHECKPOINT_FORMAT, CONFIG_MEMBER  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+C = TypeVar("C")
+
+
+@dataclass
+class TrainConfig:
+    """Settings common to every script (each script subclasses this with its own defaults)."""
+
+    exp_name: str = "ppo"
+    """name of the experiment (part of the run name)"""
+    env_id: str = "ca_env/Locomotion-v0"
+    """registered env id (``ca_env.registration``); the fields below override its kwargs"""
+    shape: str = "10x5"
+    """robot start block WxH"""
+    terrain: str = "flat"
+    """terrain spec, e.g. flat or step:x=16,h=2"""
+    obs_range: int = 1
+    """Chebyshev range r of the observation; r=1 (3x3) policies tabulate into rule files"""
+    num_worlds: int = 16
+    """worlds stepped together; the VecEnv has num_worlds * modules slots"""
+    max_cycles: int = 200
+    """rounds per episode (truncation)"""
+    progress_weight: float = 10.0
+    """team reward per cell of eastward centroid displacement per round"""
+    split_penalty: float = 10.0
+    """team reward -= split_penalty * (components - 1) after a round"""
+    terminate_on_split: bool = True
+    """end a world's episode as soon as the robot splits"""
+    shield: str = "local"
+    """'local': also mask every move that could split the robot as far as its 3x3 window can tell
+    (``ca_env.learned.local_safety_table``), in training and in evaluation; 'none': legal masks only"""
+    turns: str = "all"
+    """'all': every module may move in every round (the env's semantics); 'spaced': in each round
+    only the modules whose (x mod 3, y mod 3) is a randomly drawn class may move, so no mover sees
+    another's change and each round is one valid sequential schedule (no split from two
+    neighbours moving at once, the failure the paper's round-robin semantics never has)"""
+    reward: str = "team"
+    """'team': every module gets its world's reward (centroid displacement); 'local': each module
+    gets the team reward plus progress_weight * (its own eastward step - the team's mean step),
+    minus mover_split_penalty if it tried to move in a round that split the robot"""
+    width_penalty: float = 0.0
+    """team reward -= width_penalty * progress_weight * (growth of the robot's x extent, cells) per
+    round: centroid progress alone pays for stretching the robot into a long line (it moves the
+    centroid east as fast as walking does, for a while); with 1.0 stretching earns nothing"""
+    mover_split_penalty: float = 50.0
+    """'local' reward only: charged to every module that tried a move in a round ending in a split"""
+    seed: int = 0
+    """seed of the env streams, torch and numpy"""
+    total_timesteps: int = 3_000_000
+    """agent-steps to train (SB3 counts one per slot per round)"""
+    learning_rate: float = 3e-4
+    """Adam step size"""
+    n_steps: int = 32
+    """rounds per rollout (the batch is n_steps * num_envs agent-steps)"""
+    batch_size: int = 4096
+    """minibatch size in agent-steps"""
+    n_epochs: int = 4
+    """optimisation epochs per rollout"""
+    gamma: float = 0.98
+    """discount per round"""
+    gae_lambda: float = 0.95
+    """GAE lambda"""
+    clip_range: float = 0.2
+    """PPO clip"""
+    ent_coef: float = 0.01
+    """entropy bonus"""
+    vf_coef: float = 0.5
+    """value loss weight"""
+    stay_bias: float = 3.0
+    """added to the initial logit of 'stay': a fresh policy then moves rarely, so a robot of many
+    modules does not split in its first rounds and episodes last long enough to learn from"""
+    net_arch: str = "64,64"
+    """hidden layer widths of the policy and value MLPs, comma separated"""
+    torch_threads: int = 1
+    """torch intra-op threads (the machine is shared)"""
+    runs_dir: str = "runs"
+    """TensorBoard logs go to runs_dir/run_name"""
+    save_path: str = ""
+    """checkpoint path (default runs_dir/run_name/model.zip)"""
+    resume: str = ""
+    """continue training from this checkpoint (its weights and optimizer state)"""
+    progress_bar: bool = True
+    """show SB3's progress bar (needs tqdm and rich)"""
+    eval_rounds: int = 1000
+    """rounds of the closing evaluation with PolicyRunner (0 skips it)"""
+    eval_batch: int = 16
+    """worlds of the closing evaluation"""
+
+
+# ----------------------------------------------------------------------------- config -> CLI
+def field_docs(cls: type) -> dict[str, str]:
+    """Attribute docstrings (the string literal under each field) of a dataclass and its bases."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = tree.body[0].body  # type: ignore[attr-defined]
+        for node, nxt in zip(body, body[1:], strict=False):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
+                docs[node.target.id] = nxt.value.value.strip()
+    return docs
+
+
+def parse_config(cls: type[C], argv: list[str] | None = None, description: str | None = None) -> C:
+    """A config dataclass from the command line: one ``--field-name`` flag per field, help from its
+    docstring; booleans get ``--flag/--no-flag``."""
+    docs = field_docs(cls)
+    hints = get_type_hints(cls)
+    parser = argparse.ArgumentParser(
+        description=description or (cls.__doc__ or "").strip(),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    for f in fields(cls):  # type: ignore[arg-type]
+        flag = "--" + f.name.replace("_", "-")
+        kind = hints[f.name]
+        help_text = docs.get(f.name, "")
+        if kind is bool:
+            parser.add_argument(
+                flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default, help=help_text
+            )
+        elif kind in (int, float, str):
+            parser.add_argument(flag, dest=f.name, type=kind, default=f.default, help=help_text)
+        else:
+            raise TypeError(f"config field {cls.__name__}.{f.name} has unsupported type {kind!r}")
+    return cls(**vars(parser.parse_args(argv)))  # type: ignore[call-arg]
+
+
+def run_name(cfg: TrainConfig) -> str:
+    """cleanrl's run name: env id, experiment, seed and start time."""
+    return f"{cfg.env_id.replace('/', '-')}__{cfg.exp_name}__{cfg.seed}__{int(time.time())}"
+
+
+def net_arch(cfg: TrainConfig) -> list[int]:
+    try:
+        widths = [int(w) for w in cfg.net_arch.split(",") if w.strip()]
+    except ValueError:
+        raise ValueError(f"--net-arch must be comma-separated integers, got {cfg.net_arch!r}") from None
+    if not widths or min(widths) < 1:
+        raise ValueError(f"--net-arch needs at least one positive width, got {cfg.net_arch!r}")
+    return widths
+
+
+# ----------------------------------------------------------------------------- envs
+def env_kwargs(cfg: TrainConfig, shape: str | None = None, terrain: str | None = None) -> dict[str, Any]:
+    """The kwargs that define what the network sees and is rewarded for."""
+    return {
+        "shape": shape or cfg.shape,
+        "terrain": terrain or cfg.terrain,
+        "obs_range": cfg.obs_range,
+        "num_states": 1,
+        "progress_weight": cfg.progress_weight,
+        "split_penalty": cfg.split_penalty,
+        "terminate_on_split": cfg.terminate_on_split,
+        "max_cycles": cfg.max_cycles,
+    }
+
+
+def make_env(
+    cfg: TrainConfig, num_worlds: int | None = None, shape: str | None = None, terrain: str | None = None
+):
+    """The VecEnv over ``num_worlds`` worlds, wrapped in VecMonitor."""
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    from ca_env.registration import make_vec
+
+    env = make_vec(
+        cfg.env_id, num_worlds=num_worlds or cfg.num_worlds, seed=cfg.seed, **env_kwargs(cfg, shape, terrain)
+    )
+    if cfg.shield not in ("local", "none"):
+        raise ValueError(f"--shield must be 'local' or 'none', got {cfg.shield!r}")
+    if cfg.turns not in ("all", "spaced"):
+        raise ValueError(f"--turns must be 'all' or 'spaced', got {cfg.turns!r}")
+    if cfg.shield == "local" or cfg.turns == "spaced":
+        env = MoveFilter(env, shield=cfg.shield == "local", spaced=cfg.turns == "spaced", seed=cfg.seed)
+    if cfg.reward not in ("team", "local"):
+        raise ValueError(f"--reward must be 'team' or 'local', got {cfg.reward!r}")
+    if cfg.reward == "local" or cfg.width_penalty:
+        env = ShapedReward(
+            env,
+            cfg.progress_weight,
+            cfg.mover_split_penalty,
+            local=cfg.reward == "local",
+            width_penalty=cfg.width_penalty,
+        )
+    return VecMonitor(env)
+
+
+def _vec_env_wrapper():
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    return VecEnvWrapper
+
+
+class MoveFilter(_vec_env_wrapper()):
+    """Masks (for MaskablePPO) and vetoes (turns into "stay", for plain PPO) moves on top of the
+    legal masks: with ``shield`` those failing the 3x3 local-connectivity test (the test
+    :class:`ca_env.learned.LearnedPolicy` applies when the checkpoint says ``shield: local``),
+    with ``spaced`` those of modules outside the round's class (see ``--turns``)."""
+
+    def __init__(self, venv, shield: bool = True, spaced: bool = False, seed: int = 0) -> None:
+        super().__init__(venv)
+        self.shield, self.spaced = shield, spaced
+        self._rng = np.random.default_rng(seed)
+        n = venv.num_worlds * venv.modules
+        self._b = np.repeat(np.arange(venv.num_worlds), venv.modules)
+        self._i = np.tile(np.arange(venv.modules), venv.num_worlds)
+        self._masks = np.ones((n, venv.action_space.n), dtype=bool)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        from ca_env.executor import neighbourhoods
+        from ca_env.learned import safe_move_masks
+
+        world = self.venv.lattice.world
+        masks = self.venv.action_masks()
+        if self.shield:
+            safe = safe_move_masks(neighbourhoods(world, self._b, self._i, 1))
+            bits = ((safe[:, None] >> np.arange(9)) & 1).astype(bool)
+            masks = masks & np.tile(bits, (1, masks.shape[1] // 9))
+        if self.spaced:
+            cls = self._rng.integers(0, 3, size=(world.batch, 1, 2))  # one class per world
+            pos = world.pos[:, :, :2]
+            may_move = ((pos % 3) == cls).all(axis=2).reshape(-1)
+            masks = masks.copy()
+            masks[~may_move, 1:] = False
+        self._masks = masks
+
+    def action_masks(self) -> np.ndarray:
+        return self._masks
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
+        if method_name == "action_masks":
+            return list(self._masks[list(self.venv._get_indices(indices))])
+        return self.venv.env_method(method_name, *method_args, indices=indices, **method_kwargs)
+
+    def reset(self) -> np.ndarray:
+        obs = self.venv.reset()
+        self._refresh()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        acts = np.asarray(actions).reshape(-1).astype(np.int64)
+        allowed = self._masks[np.arange(len(acts)), acts]
+        self.venv.step_async(np.where(allowed, acts, 0))
+
+    def step_wait(self):
+        out = self.venv.step_wait()
+        self._refresh()
+        return out
+
+
+class ShapedReward(_vec_env_wrapper()):
+    """Per-module credit on top of the team reward (``--reward local``).
+
+    Each module gets ``progress_weight * (its own eastward step - the team's mean step)`` (zero
+    mean over the team, so the team's total reward is unchanged by it) and, when the round ends
+    in a split, every module that tried a move this round is charged ``mover_split_penalty``:
+    the team penalty alone rewards a module for a risky step east that splits the robot.
+    With ``width_penalty`` every module is also charged for the growth of the robot's x extent
+    (``--width-penalty``). A world that ended this round (and was reset) gets neither term.
+    """
+
+    def __init__(
+        self,
+        venv,
+        progress_weight: float,
+        mover_split_penalty: float,
+        local: bool = True,
+        width_penalty: float = 0.0,
+    ) -> None:
+        super().__init__(venv)
+        self.progress_weight = float(progress_weight)
+        self.mover_split_penalty = float(mover_split_penalty) if local else 0.0
+        self.local = bool(local)
+        self.width_penalty = float(width_penalty)
+        self._x_before: np.ndarray | None = None
+        self._tried: np.ndarray | None = None
+
+    def reset(self) -> np.ndarray:
+        return self.venv.reset()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        base = self.venv
+        acts = np.asarray(actions).reshape(-1).astype(np.int64)
+        legal = self.venv.action_masks()[np.arange(len(acts)), acts]  # the shield's masks when shielded
+        self._tried = (legal & (acts % 9 != 0)).reshape(base.num_worlds, base.modules)
+        self._x_before = base.lattice.world.pos[:, :, 0].copy()  # (B, N) before the round
+        base.step_async(actions)
+
+    def step_wait(self):
+        from ca_env.core import kernels as K
+
+        obs, rewards, dones, infos = self.venv.step_wait()
+        base = self.venv
+        n = base.modules
+        world = base.lattice.world
+        ended = dones.reshape(-1, n)[:, 0]
+        x_after = world.pos[:, :, 0]
+        step = (x_after - self._x_before).astype(np.float32)  # (B, N) cells east this round
+        step[ended] = 0.0
+        step = step - step.mean(axis=1, keepdims=True) if self.local else np.zeros_like(step)
+        if self.width_penalty:
+            width = lambda x: x.max(axis=1) - x.min(axis=1)  # noqa: E731
+            growth = (width(x_after) - width(self._x_before)).astype(np.float32)
+            growth[ended] = 0.0
+            step -= self.width_penalty * growth[:, None]
+        split = world.stats[:, K.S_COMPONENTS] > 1
+        for b in np.flatnonzero(ended):  # the metrics of the round that ended the episode
+            split[b] = infos[b * n]["metrics"]["components"] > 1
+        charge = self.mover_split_penalty * (self._tried & split[:, None])
+        return obs, rewards + (self.progress_weight * step - charge).reshape(-1), dones, infos
+
+
+def setup(cfg: TrainConfig) -> tuple[str, Path]:
+    """Torch threads; returns the TensorBoard folder ``runs_dir/run_name`` and the checkpoint path
+    (default ``runs_dir/run_name/model.zip``)."""
+    import torch
+
+    torch.set_num_threads(max(1, cfg.torch_threads))
+    run_dir = Path(cfg.runs_dir) / run_name(cfg)
+    path = Path(cfg.save_path) if cfg.save_path else run_dir / "model.zip"
+    return str(run_dir), path
+
+
+def ppo_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    import torch
+
+    widths = net_arch(cfg)
+    return {
+        "learning_rate": cfg.learning_rate,
+        "n_steps": cfg.n_steps,
+        "batch_size": cfg.batch_size,
+        "n_epochs": cfg.n_epochs,
+        "gamma": cfg.gamma,
+        "gae_lambda": cfg.gae_lambda,
+        "clip_range": cfg.clip_range,
+        "ent_coef": cfg.ent_coef,
+        "vf_coef": cfg.vf_coef,
+        "policy_kwargs": {"net_arch": {"pi": widths, "vf": widths}, "activation_fn": torch.nn.Tanh},
+        "seed": cfg.seed,
+        "device": "cpu",
+        "verbose": 1,
+    }
+
+
+def build_model(algo_cls, cfg: TrainConfig, env, tb_dir: str | None):
+    """A fresh model (its 'stay' logit raised by ``stay_bias``), or the ``--resume`` checkpoint
+    attached to ``env``."""
+    if cfg.resume:
+        from ca_env.learned import read_checkpoint_config
+
+        meta = read_checkpoint_config(cfg.resume)
+        if meta["env_kwargs"]["obs_range"] != cfg.obs_range:
+            raise ValueError(
+                f"{cfg.resume}: trained with obs_range {meta['env_kwargs']['obs_range']}, --obs-range is {cfg.obs_range}"
+            )
+        # the optimisation settings of this run replace the checkpoint's (e.g. a lower ent_coef)
+        overrides = {
+            k: getattr(cfg, k) for k in ("learning_rate", "ent_coef", "vf_coef", "n_epochs", "batch_size")
+        }
+        return algo_cls.load(cfg.resume, env=env, device="cpu", tensorboard_log=tb_dir, **overrides)
+    import torch
+
+    model = algo_cls("MlpPolicy", env, tensorboard_log=tb_dir, **ppo_kwargs(cfg))
+    with torch.no_grad():
+        model.policy.action_net.bias[0] += cfg.stay_bias  # action 0 is "stay"
+    return model
+
+
+# ----------------------------------------------------------------------------- logging
+def metrics_callback(modules_of: Any = None):
+    """An SB3 callback logging the finished worlds' episode metrics (velocity, splits)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class EpisodeMetrics(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.velocity: list[float] = []
+            self.split: list[float] = []
+            self.length: list[float] = []
+
+        def _on_step(self) -> bool:
+            n = self.training_env.get_attr("modules")[0]
+            for info in self.locals["infos"][::n]:  # one slot per world
+                m = info.get("metrics")
+                if m is not None:
+                    self.velocity.append(m["velocity"])
+                    self.split.append(float(m["components"] > 1))
+                    self.length.append(m["round"])
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.velocity:
+                self.logger.record("episode/velocity", float(np.mean(self.velocity)))
+                self.logger.record("episode/split_fraction", float(np.mean(self.split)))
+                self.logger.record("episode/rounds", float(np.mean(self.length)))
+                self.velocity, self.split, self.length = [], [], []
+
+    return EpisodeMetrics()
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=5
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_checkpoint(
+    model, cfg: TrainConfig, path: Path, algo: str, extra: dict[str, Any] | None = None
+) -> Path:
+    """The SB3 zip with ``ca_env.json`` inside, and the same JSON beside it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(path)
+    meta = {
+        "format": CHECKPOINT_FORMAT,
+        "algo": algo,
+        "shield": cfg.shield,
+        "env_id": cfg.env_id,
+        "env_kwargs": env_kwargs(cfg),
+        "train_config": dataclasses.asdict(cfg),
+        "num_timesteps": int(model.num_timesteps),
+        "commit": git_commit(),
+        "command": " ".join(sys.argv),
+        **(extra or {}),
+    }
+    text = json.dumps(meta, indent=2, sort_keys=True)
+    with zipfile.ZipFile(path, "a") as archive:
+        archive.writestr(CONFIG_MEMBER, text)
+    path.with_suffix(".json").write_text(text + "\n", encoding="utf-8")
+    return path
+
+
+def update_checkpoint_meta(path: Path, **extra: Any) -> None:
+    """Add keys (e.g. the evaluation) to the JSON beside the checkpoint."""
+    side = Path(path).with_suffix(".json")
+    meta = json.loads(side.read_text(encoding="utf-8"))
+    meta.update(extra)
+    side.write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+
+
+# ----------------------------------------------------------------------------- evaluation
+def evaluate(
+    policy, shape: str = "10x5", terrain: str = "flat", batch: int = 16, seed: int = 0, rounds: int = 1000
+) -> dict:
+    """The benchmark's protocol: ``PolicyRunner(policy, shape, terrain, batch, seed).run(rounds)``."""
+    from ca_env.executor import PolicyRunner
+
+    runner = PolicyRunner(policy, shape=shape, terrain=terrain, batch=batch, seed=seed)
+    start = time.perf_counter()
+    runner.run(rounds)
+    wall = time.perf_counter() - start
+    summaries = runner.summaries()
+    velocities = [s.velocity for s in summaries]
+    return {
+        "shape": shape,
+        "terrain": terrain,
+        "batch": batch,
+        "seed": seed,
+        "rounds": rounds,
+        "velocity_mean": float(np.mean(velocities)),
+        "velocity_min": float(np.min(velocities)),
+        "velocity_max": float(np.max(velocities)),
+        "split_worlds": int(sum(s.disconnected_round is not None for s in summaries)),
+        "deadlocked_worlds": int(sum(s.deadlock_round is not None for s in summaries)),
+        "wall_s": wall,
+    }
+
+
+def finish(
+    model, cfg: TrainConfig, path: Path, algo: str, train_wall: float, extra: dict | None = None
+) -> dict:
+    """Save, tabulate (r=1), evaluate with PolicyRunner, print and record the numbers."""
+    from ca_env.learned import LearnedPolicy
+
+    agent_steps = int(model.num_timesteps)
+    report: dict[str, Any] = {
+        "train_wall_s": round(train_wall, 1),
+        "agent_steps": agent_steps,
+        "agent_steps_per_s": round(agent_steps / max(train_wall, 1e-9), 1),
+        **(extra or {}),
+    }
+    save_checkpoint(model, cfg, path, algo, {"training": report})
+    policy = LearnedPolicy.load(path)
+    if cfg.obs_range == 1:
+        from ca_env.tabulate import LookupTablePolicy, legal_masks_of, neighbourhood_space
+
+        table = LookupTablePolicy.from_policy(policy, name=path.stem)
+        legal = legal_masks_of(neighbourhood_space())
+        if ((legal >> table.moves) & 1 & (table.moves != 0)).any():
+            rules_path = table.save_rules(
+                path.with_suffix(".rules"),
+                comment=f"{path.name}: learned {algo} policy, tabulated on every 3x3 input",
+            )
+            report["rules"] = str(rules_path)
+        else:  # a rule file needs at least one rule
+            report["rules"] = None
+            print(f"{path}: the policy never moves; no rule file written")
+    if cfg.eval_rounds > 0:
+        report["evaluation"] = evaluate(policy, cfg.shape, cfg.terrain, cfg.eval_batch, 0, cfg.eval_rounds)
+    update_checkpoint_meta(path, training=report)
+    print(json.dumps({"checkpoint": str(path), **report}, indent=2))
+    return report
