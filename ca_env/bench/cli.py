@@ -37,6 +37,25 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--out", default=DEFAULT_OUT, help=f"leaderboard directory (default {DEFAULT_OUT})")
     run.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
     run.add_argument("--rerun", action="store_true", help="re-evaluate cells already stored")
+    run.add_argument(
+        "--backend",
+        choices=("process", "ray"),
+        default="process",
+        help="process: a local process pool (default); ray: one Ray task per cell (needs the ray extra)",
+    )
+    run.add_argument(
+        "--address",
+        default=None,
+        metavar="ADDR",
+        help="with --backend ray: join this Ray cluster (e.g. auto, head:6379; a token-auth cluster needs "
+        "RAY_AUTH_MODE=token for an explicit address); default starts a local Ray",
+    )
+    run.add_argument(
+        "--max-retries",
+        type=int,
+        default=1,
+        help="with --backend ray: retries of a cell that raised or lost its worker before it is recorded as failed",
+    )
     run.add_argument("--no-report", action="store_true", help="store results only; write no leaderboard")
     run.add_argument("--no-gifs", action="store_true", help="skip the per-task GIFs")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -87,6 +106,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     import os
 
     from ca_env.bench.evaluate import available_reference_policies
+    from ca_env.bench.ray_backend import RayUnavailableError
     from ca_env.bench.report import build_board, format_table, write_report
     from ca_env.bench.runner import run_suite
     from ca_env.bench.store import DatabaseError
@@ -96,6 +116,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if workers < 1:
         raise CliError(f"--workers must be >= 1, got {workers}")
+    if args.address and args.backend != "ray":
+        raise CliError("--address needs --backend ray")
+    if args.max_retries < 0:
+        raise CliError(f"--max-retries must be >= 0, got {args.max_retries}")
     store = _open(args.db, readonly=False)
     try:
         start = time.perf_counter()
@@ -108,17 +132,29 @@ def cmd_run(args: argparse.Namespace) -> int:
                 workers=workers,
                 rerun=args.rerun,
                 progress=not args.no_progress,
+                backend=args.backend,
+                address=args.address,
+                max_retries=args.max_retries,
             )
         except DatabaseError as exc:
             raise CliError(str(exc)) from None
         except KeyError as exc:
             raise CliError(exc.args[0]) from None
+        except RayUnavailableError as exc:
+            raise CliError(str(exc)) from None
         elapsed = time.perf_counter() - start
+        where = f"{workers} workers" if args.backend == "process" else f"ray {args.address or 'local'}"
         print(
             f"suite {suite.version}: {counts['evaluated']} cells evaluated, {counts['skipped']} already stored "
-            f"({elapsed:.1f} s, {workers} workers) -> {args.db}",
+            f"({elapsed:.1f} s, {where}) -> {args.db}",
             file=sys.stderr,
         )
+        if counts.get("failed"):
+            print(
+                f"ca-env: warning: {counts['failed']} cells failed after {args.max_retries} retries; their errors "
+                f"are in the failures table of {args.db}, and the next run tries them again",
+                file=sys.stderr,
+            )
         board = build_board(suite, store.rows(suite.version))
     finally:
         store.close()

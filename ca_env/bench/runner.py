@@ -1,4 +1,5 @@
-"""Run a suite: every (policy, task, seed) cell not yet stored, in parallel processes.
+"""Run a suite: every (policy, task, seed) cell not yet stored, in parallel processes (or, with
+``backend="ray"``, as Ray tasks on this machine or a cluster: :mod:`ca_env.bench.ray_backend`).
 
 Workers evaluate cells and return plain dicts; the parent alone writes SQLite, one committed
 row per finished cell, so killing the run at any moment keeps every finished cell and a rerun
@@ -26,6 +27,8 @@ from ca_env.bench.suite import Suite
 from ca_env.core.world import parse_shape
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
+#: values of ``run_suite(backend=...)`` / ``ca-env bench run --backend``
+BACKENDS = ("process", "ray")
 
 
 @dataclass(frozen=True)
@@ -94,10 +97,6 @@ def evaluate_cell(suite: Suite, cell: Cell) -> dict[str, Any]:
     }
 
 
-def _worker(suite: Suite, cell: Cell) -> dict[str, Any]:
-    return evaluate_cell(suite, cell)
-
-
 def plan_cells(suite: Suite, policies: Sequence[str], tasks: Sequence[str] | None = None) -> list[Cell]:
     """Every cell of the suite for these policies (tasks: all, or the names given, suite order)."""
     names = [t.name for t in suite.tasks]
@@ -125,11 +124,22 @@ def run_suite(
     rerun: bool = False,
     progress: bool = True,
     on_row: Callable[[dict[str, Any]], None] | None = None,
+    backend: str = "process",
+    address: str | None = None,
+    max_retries: int = 1,
+    cell_fn: Callable[[Suite, Cell], dict[str, Any]] = evaluate_cell,
 ) -> dict[str, int]:
     """Evaluate the cells not stored yet (or stored for another policy digest) and store them.
 
-    Returns counts: ``planned``, ``skipped`` (already stored), ``evaluated``.
+    ``backend``: "process" (a local process pool of ``workers``; a cell error aborts the run) or
+    "ray" (one Ray task per cell, local or on the cluster at ``address``; a cell that fails or
+    loses its worker is retried ``max_retries`` times, then recorded in the store's failures).
+    ``cell_fn`` evaluates one cell (tests substitute one that crashes).
+    Returns counts: ``planned``, ``skipped`` (already stored), ``evaluated`` (rows written) and,
+    for the Ray backend, ``failed`` (cells recorded as failed).
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     store.check_suite(suite.version, suite.hash)
     digests = {p: policy_digest(p) for p in policies}
     # fail early on a bad spec, before any worker starts
@@ -147,21 +157,53 @@ def run_suite(
         if on_row is not None:
             on_row(row)
 
+    def fail(cell: Cell, error: str, attempts: int) -> None:
+        store.write_failure(
+            {
+                "policy": cell.policy,
+                "policy_digest": digests[cell.policy],
+                "suite": suite.version,
+                "suite_hash": suite.hash,
+                "task": cell.task,
+                "seed": cell.seed,
+                "attempts": attempts,
+                "error": error,
+                "backend": backend,
+                "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                **common,
+            }
+        )
+
     bar = None
     if progress and todo:
         from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc=f"bench {suite.version}", unit="cell", dynamic_ncols=True)
+    failed = 0
     try:
-        if workers <= 1 or len(todo) <= 1:
+        if backend == "ray":
+            from ca_env.bench.ray_backend import run_cells
+
+            ordered = sorted(todo, key=lambda c: -_cost(suite, c, compiled[c.policy]))
+            failed = run_cells(
+                suite,
+                ordered,
+                finish,
+                fail,
+                cell_fn,
+                address=address,
+                max_retries=max_retries,
+                on_done=bar.update if bar is not None else None,
+            )
+        elif workers <= 1 or len(todo) <= 1:
             for cell in todo:
-                finish(evaluate_cell(suite, cell))
+                finish(cell_fn(suite, cell))
                 if bar is not None:
                     bar.update()
         else:
             ordered = sorted(todo, key=lambda c: -_cost(suite, c, compiled[c.policy]))
             with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                pending = {pool.submit(_worker, suite, c) for c in ordered}
+                pending = {pool.submit(cell_fn, suite, c) for c in ordered}
                 try:
                     while pending:
                         done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -176,4 +218,7 @@ def run_suite(
     finally:
         if bar is not None:
             bar.close()
-    return {"planned": len(cells), "skipped": len(cells) - len(todo), "evaluated": len(todo)}
+    counts = {"planned": len(cells), "skipped": len(cells) - len(todo), "evaluated": len(todo) - failed}
+    if backend == "ray":
+        counts["failed"] = failed
+    return counts

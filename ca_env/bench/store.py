@@ -7,6 +7,10 @@ other SQLite file, another schema version) is refused before anything writes to 
 
 Schema version 1: ``PRAGMA application_id`` = ``APPLICATION_ID``, ``PRAGMA user_version`` = 1,
 ``meta(key, value)`` holding ``schema = ca_env.bench.results``, and ``results`` as in ``_SCHEMA``.
+Also within version 1 (added without a bump: older files gain it on their first read-write open,
+older code ignores it): ``failures`` as in ``_FAILURES_SCHEMA``, one row per cell that still
+failed after its retries (``--backend ray``), with its error; a later successful row of the cell
+deletes it, and a run plans a failed cell again like any cell without a result.
 """
 
 from __future__ import annotations
@@ -55,6 +59,40 @@ CREATE TABLE results (
     PRIMARY KEY (policy, suite, task, seed)
 );
 """
+
+_FAILURES_SCHEMA = """
+CREATE TABLE IF NOT EXISTS failures (
+    policy TEXT NOT NULL,
+    policy_digest TEXT NOT NULL,
+    suite TEXT NOT NULL,
+    suite_hash TEXT NOT NULL,
+    task TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    attempts INTEGER NOT NULL,        -- tries made (first attempt plus retries)
+    error TEXT NOT NULL,              -- the last attempt's error (type and message / trace)
+    backend TEXT NOT NULL,            -- e.g. ray
+    git_commit TEXT NOT NULL,
+    hardware TEXT NOT NULL,
+    date TEXT NOT NULL,               -- UTC ISO 8601
+    PRIMARY KEY (policy, suite, task, seed)
+);
+"""
+
+#: failure columns in table order
+FAILURE_COLUMNS = (
+    "policy",
+    "policy_digest",
+    "suite",
+    "suite_hash",
+    "task",
+    "seed",
+    "attempts",
+    "error",
+    "backend",
+    "git_commit",
+    "hardware",
+    "date",
+)
 
 #: result columns in table order
 COLUMNS = (
@@ -136,13 +174,15 @@ class ResultStore:
             _check_existing(self.path)
             uri = f"{self.path.resolve().as_uri()}?mode={'ro' if readonly else 'rw'}"
             self.con = sqlite3.connect(uri, uri=True)
+            if not readonly:
+                self.con.executescript(_FAILURES_SCHEMA)  # files written before the table existed
         elif readonly:
             raise DatabaseError(f"{self.path}: no results database (run `ca-env bench run` first)")
         else:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.con = sqlite3.connect(self.path)
             with self.con:
-                self.con.executescript(_SCHEMA)
+                self.con.executescript(_SCHEMA + _FAILURES_SCHEMA)
                 self.con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
                 self.con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
                 self.con.executemany(
@@ -189,6 +229,37 @@ class ResultStore:
                 f"INSERT OR REPLACE INTO results ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
                 values,
             )
+            self.con.execute(
+                "DELETE FROM failures WHERE policy = ? AND suite = ? AND task = ? AND seed = ?",
+                (row["policy"], row["suite"], row["task"], row["seed"]),
+            )
+
+    def write_failure(self, row: dict[str, Any]) -> None:
+        """Record (or replace) a cell that failed after its retries, in its own transaction."""
+        missing = [c for c in FAILURE_COLUMNS if c not in row]
+        if missing:
+            raise ValueError(f"failure row lacks columns {missing}")
+        with self.con:
+            self.con.execute(
+                f"INSERT OR REPLACE INTO failures ({', '.join(FAILURE_COLUMNS)}) "
+                f"VALUES ({', '.join('?' * len(FAILURE_COLUMNS))})",
+                [row[c] for c in FAILURE_COLUMNS],
+            )
+
+    def failures(self, suite: str | None = None) -> list[dict[str, Any]]:
+        """The failed cells (none for a file older than the table, opened read-only)."""
+        has_table = self.con.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'failures'"
+        ).fetchone()
+        if has_table is None:
+            return []
+        query = f"SELECT {', '.join(FAILURE_COLUMNS)} FROM failures"
+        args: tuple = ()
+        if suite is not None:
+            query += " WHERE suite = ?"
+            args = (suite,)
+        query += " ORDER BY policy, task, seed"
+        return [dict(zip(FAILURE_COLUMNS, values, strict=True)) for values in self.con.execute(query, args)]
 
     def write_many(self, rows: Iterable[dict[str, Any]]) -> None:
         for row in rows:
