@@ -7,7 +7,7 @@ import importlib
 
 import pytest
 
-MODULES = ["ca_env.core.simulator", "ca_env.envs.parallel"]
+MODULES = ["ca_env.core.simulator", "ca_env.envs.parallel", "ca_env.envs.aec"]
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -255,7 +255,6 @@ def test_compiled_matcher_agrees_with_rule_matches(name: str) -> None:
     rng = np.random.default_rng(0)
     grids = random_neighbourhoods(rng, rules, 4000)
     rx, ry = rules.radius_x, rules.radius_y
-    bits = np.zeros(rules.num_categories, dtype=np.uint64)
     matched = 0
     for grid in grids:
         cells = np.zeros((1, 1, grid.shape[0] + 2, grid.shape[1] + 2), dtype=np.uint8)
@@ -265,7 +264,7 @@ def test_compiled_matcher_agrees_with_rule_matches(name: str) -> None:
             return int(grid[ry - dy, rx + dx])
 
         expected = rules.first_match(category_at)
-        got = K.match_rule(cells, 0, 0, rx + 1, ry + 1, rules.forbid, rx, ry, bits)
+        got = K.match_rule(cells, 0, 0, rx + 1, ry + 1, rules.forbid, rx, ry)
         assert got == expected, f"{name}: compiled {got}, Rule.matches {expected}\n{grid}"
         if rules.exclusive:
             assert sum(r.matches(category_at) for r in rules.rules) <= 1

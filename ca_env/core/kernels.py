@@ -90,12 +90,11 @@ def legal_mask(cells, b, z, gx, gy):
 
 
 @nb.njit(cache=True, inline="always")
-def match_rule(cells, b, z, gx, gy, forbid, rx, ry, bits):
+def match_rule(cells, b, z, gx, gy, forbid, rx, ry):
     """Index of the first rule whose tests hold at (gx, gy), or -1.
 
     The window is read once, without branches, into bit boards (modules, obstacles, and one
     per non-zero state); a rule holds when no category has a bit where the rule forbids it.
-    ``bits`` is unused scratch kept for signature stability.
     """
     n_cats = forbid.shape[1]
     mod = np.uint64(0)
@@ -218,16 +217,14 @@ def _enclosed(cells, b, z, gx, gy):
 
 
 @nb.njit(cache=True, inline="always")
-def _fire(
-    cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, bits, rule_counts, moves_only
-):
+def _fire(cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, rule_counts, moves_only):
     """Apply the first matching rule to module i; return the rule index or -1."""
     z = pos[b, i, 2]
     gx = pos[b, i, 0] - x0[b]
     gy = pos[b, i, 1] - y0
     if moves_only and _enclosed(cells, b, z, gx, gy):
         return -1
-    k = match_rule(cells, b, z, gx, gy, forbid, rx, ry, bits)
+    k = match_rule(cells, b, z, gx, gy, forbid, rx, ry)
     if k >= 0:
         apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k])
         rule_counts[b, k] += 1
@@ -389,12 +386,9 @@ def end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, ch
 
 
 @nb.njit(cache=True)
-def _any_rule_applies(cells, pos, x0, y0, b, forbid, rx, ry, bits):
+def _any_rule_applies(cells, pos, x0, y0, b, forbid, rx, ry):
     for i in range(pos.shape[1]):
-        if (
-            match_rule(cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0, forbid, rx, ry, bits)
-            >= 0
-        ):
+        if match_rule(cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0, forbid, rx, ry) >= 0:
             return True
     return False
 
@@ -454,7 +448,6 @@ def run_rule_rounds(
     """Run every world until ``stats[b, S_ROUNDS] == target_rounds`` or its window must grow."""
     n_worlds = pos.shape[0]
     n = pos.shape[1]
-    n_cats = forbid.shape[1]
     moves_only = True
     for k in range(moves.shape[0]):
         if moves[k] == 0:
@@ -462,7 +455,6 @@ def run_rule_rounds(
     for b in nb.prange(n_worlds):
         if stats[b, S_STATUS] != STATUS_OK:
             continue
-        bits = np.zeros(n_cats, dtype=np.uint64)
         order = np.empty(n, dtype=np.int64)
         wpos = np.empty((1, n, 3), dtype=np.int64)
         stack = np.empty(n, dtype=np.int64)
@@ -485,7 +477,7 @@ def run_rule_rounds(
                 for step in range(n):
                     i = order[step]
                     k = _fire(
-                        cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, bits,
+                        cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry,
                         rule_counts, moves_only,
                     )  # fmt: skip
                     if k >= 0:
@@ -495,14 +487,14 @@ def run_rule_rounds(
                 # have missed the modules that could still act
                 deadlocked = matched == 0 and (
                     scheduler == SCHED_ROUND_ROBIN
-                    or not _any_rule_applies(cells, pos, x0, y0, b, forbid, rx, ry, bits)
+                    or not _any_rule_applies(cells, pos, x0, y0, b, forbid, rx, ry)
                 )
             else:
                 # synchronous: every module decides on the same snapshot, then moves run in a
                 # random order and a move that has become illegal is skipped
                 for i in range(n):
                     k = match_rule(
-                        cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0, forbid, rx, ry, bits
+                        cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0, forbid, rx, ry
                     )
                     if k >= 0:
                         matched += 1
