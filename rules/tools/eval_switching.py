@@ -1,10 +1,12 @@
 """Compare the 8-rule set, the 22-rule set and SwitchingPolicy (all on PolicyRunner, random round-robin).
 
 Courses, per robot shape (h = its height): ``mixed`` (flat, bumps of height h-1, a wall of height
-h+1; goal x >= 26) and the 8-rule set's own terrains, where it is competitive (bumps h-1, stairs,
-a pit). A world succeeds when every module stands at x >= goal within the budget; a world that
-split (ever) never succeeds. Then flat-ground velocity. "8-rule share": executed switcher
-decisions that were 8-rule moves.
+h+1; goal x >= 26), the 8-rule set's own terrains, where it is competitive (bumps h-1, stairs,
+a pit), and ``--layers`` stacked copies of the robot over the bumps (layers touch only through
+overlapping cells: layers that move at different speeds drift apart and split the robot). A
+world succeeds when every module stands at x >= goal within the budget; a world that split
+(ever, also after the goal on the layered run, which plays the whole budget) never succeeds.
+Then flat-ground velocity. "8-rule share": executed switcher decisions that were 8-rule moves.
 
     .venv/bin/python rules/tools/eval_switching.py --shapes 6x3 --seeds 16 --rounds 1000
 """
@@ -86,19 +88,27 @@ def eight_share(runner: PolicyRunner) -> float | None:
 
 
 def run_course(
-    policy: Policy, shape: str, terrain: str, goal: int, seeds: int, rounds: int, chunk: int = 5
+    policy: Policy,
+    shape: str,
+    terrain: str,
+    goal: int,
+    seeds: int,
+    rounds: int,
+    chunk: int = 5,
+    full_budget: bool = False,
 ) -> Result:
-    """Success / rounds / splits over ``seeds`` worlds (checked every ``chunk`` rounds)."""
+    """Success / rounds / splits over ``seeds`` worlds (checked every ``chunk`` rounds). Stops
+    once every world is done, unless ``full_budget`` (a split after the goal still counts)."""
     runner = PolicyRunner(policy, shape=shape, terrain=terrain, batch=seeds, seed=0)
     w = runner.world
     done = np.full(seeds, -1)
     split = np.zeros(seeds, dtype=bool)
-    while runner.rounds < rounds and ((done < 0) & ~split).any():
+    while runner.rounds < rounds and (full_budget or ((done < 0) & ~split).any()):
         runner.run(chunk)
         split |= w.stats[:, K.S_SPLIT] >= 0
         hit = (w.pos[:, :, 0].min(axis=1) >= goal) & (done < 0) & ~split
         done[hit] = runner.rounds
-    ok = done >= 0
+    ok = (done >= 0) & ~split
     stuck = (w.stats[:, K.S_DEADLOCK] >= 0) & ~ok
     return Result(
         success=int(ok.sum()),
@@ -132,6 +142,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=16)
     p.add_argument("--rounds", type=int, default=1000, help="round budget per course")
     p.add_argument("--no-eight-courses", action="store_true", help="only the mixed course")
+    p.add_argument("--layers", type=int, default=3, help="layers of the stacked run over bumps (0: skip)")
     p.add_argument("--flat-shape", default="10x5", help="shape for the flat velocity ('' to skip)")
     p.add_argument("--flat-rounds", type=int, default=600)
     p.add_argument("--flat-seeds", type=int, default=8)
@@ -149,11 +160,17 @@ def main() -> None:
             courses = [(f"mixed (flat, bumps h={max(1, h - 1)}, wall h={h + 1})", *mixed_terrain(h, tmp))]
             if not a.no_eight_courses:
                 courses += [(spec, spec, goal) for spec, goal in eight_courses(h)]
-            for label, terrain, goal in courses:
+            runs = [(shape, label, terrain, goal, False) for label, terrain, goal in courses]
+            if a.layers > 0:  # the whole budget: layers that drift apart split after the goal
+                spec, goal = eight_courses(h)[0]
+                runs.append(
+                    (f"{shape}x{a.layers}", f"{spec}, {a.layers} layers, whole budget", spec, goal, True)
+                )
+            for robot, label, terrain, goal, full in runs:
                 for name, pol in policies():
-                    r = run_course(pol, shape, terrain, goal, a.seeds, a.rounds)
+                    r = run_course(pol, robot, terrain, goal, a.seeds, a.rounds, full_budget=full)
                     print(
-                        f"| {shape} | {label} (goal x>={goal}) | {name} | {r.success}/{r.worlds} | {_fmt(r.median)} "
+                        f"| {robot} | {label} (goal x>={goal}) | {name} | {r.success}/{r.worlds} | {_fmt(r.median)} "
                         f"| {_fmt(r.worst)} | {r.splits} | {r.deadlocks} | {_fmt(r.share8, '.2f')} |",
                         flush=True,
                     )
