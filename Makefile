@@ -13,8 +13,10 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $@
 
-run: $(STAMP)  ## the main job: benchmark the reference policies, write the leaderboard and pictures
-	$(BIN)/ca-env bench run --suite v0
+# The main job: evaluate the reference policies afresh on suite v0 (--rerun replaces their rows;
+# rows of other policies in the database, e.g. learned checkpoints, are kept and ranked too).
+run: $(STAMP)  ## benchmark the reference policies, write the leaderboard and pictures
+	$(BIN)/ca-env bench run --suite v0 --rerun
 	$(BIN)/ca-env bench show --suite v0
 
 # Two pytest workers on two cores: each runs numba single-threaded, and OpenMP threads sleep
