@@ -103,7 +103,8 @@ class LookupTablePolicy(Policy):
     def to_rules(self, name: str | None = None, comment: str = "") -> str:
         """The table as an exclusive rule file: one rule per merged group of neighbourhoods.
 
-        Illegal table entries (never executed) and 'stay' entries become no rule.
+        Illegal table entries (never executed) and 'stay' entries become no rule; a table
+        with no move left is refused (a rule file holds at least one rule).
         """
         windows = neighbourhood_space()
         legal = legal_masks_of(windows)
@@ -122,6 +123,8 @@ class LookupTablePolicy(Policy):
                     symbols = ["@" if (row, col) == (1, 1) else _SYMBOLS[cells[row, col]] for col in range(3)]
                     lines.append("    " + " ".join(symbols))
                 lines.append("")
+        if serial == 0:
+            raise ValueError(f"policy table {self.name} never moves: there is no rule to export")
         return "\n".join(lines)
 
     def save_rules(self, path: str | Path, **kwargs) -> Path:
