@@ -5,18 +5,16 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 from pettingzoo import AECEnv
 
 from ca_env.core import kernels as K
-from ca_env.core.geometry import MODULE, NUM_ACTIONS
-from ca_env.envs.batched import EnvConfig, LatticeBatch
+from ca_env.core.geometry import NUM_ACTIONS
 from ca_env.envs.observe import observe_module
-from ca_env.envs.parallel import InvalidActionError, SeedStream, _show
-from ca_env.envs.rendering import RENDER_MODES, WorldPainter, check_render_mode
+from ca_env.envs.parallel import InvalidActionError, LatticeAgents, _show
+from ca_env.envs.rendering import RENDER_MODES
 
 
-class RoundRobinAECEnv(AECEnv):
+class RoundRobinAECEnv(LatticeAgents, AECEnv):
     """Lattice locomotion with the paper's scheduling: one module acts at a time, seeing the
     lattice as the modules before it in the round left it.
 
@@ -92,42 +90,12 @@ class RoundRobinAECEnv(AECEnv):
         max_cycles: int = 500,
         render_mode: str | None = None,
     ) -> None:
-        super().__init__()
-        self.config = EnvConfig(
-            shape=shape,
-            terrain=terrain,
-            scheduler=scheduler,
-            obs_range=obs_range,
-            num_states=num_states,
-            progress_weight=progress_weight,
-            split_penalty=split_penalty,
-            terminate_on_split=terminate_on_split,
-            check_connectivity=check_connectivity,
-        ).validated()
-        if int(max_cycles) < 1:
-            raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
-        self.max_cycles = int(max_cycles)
-        self.render_mode = check_render_mode(render_mode)
-        self._seeds = SeedStream()
-        self.lattice = LatticeBatch(self.config, batch=1, seed=0)
+        AECEnv.__init__(self)
+        LatticeAgents.__init__(
+            self, shape, terrain, scheduler, obs_range, num_states, progress_weight, split_penalty,
+            terminate_on_split, check_connectivity, max_cycles, render_mode,
+        )  # fmt: skip
         n = self.lattice.world.modules
-        self.possible_agents = [f"module_{i}" for i in range(n)]
-        self.agents = []
-        self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        self.observation_spaces = {
-            a: spaces.Dict(
-                {
-                    "observation": spaces.Box(0, 1, self.config.obs_shape, dtype=np.int8),
-                    "action_mask": spaces.Box(0, 1, (self.config.num_actions,), dtype=np.int8),
-                }
-            )
-            for a in self.possible_agents
-        }
-        self.action_spaces = {a: spaces.Discrete(self.config.num_actions) for a in self.possible_agents}
-        _, depth, height, width = self.lattice.world.cells.shape
-        self._state_hw = (height, width)
-        self.state_space = spaces.Box(0, MODULE + num_states - 1, (depth, height, width), dtype=np.uint8)
-        self._painter = WorldPainter()
         self._wpos = np.empty((1, n, 3), dtype=np.int64)
         self._stack = np.empty(n, dtype=np.int64)
         self.rewards, self._cumulative_rewards, self.terminations, self.truncations, self.infos = (
@@ -138,18 +106,6 @@ class RoundRobinAECEnv(AECEnv):
             {},
         )
         self.agent_selection = self.possible_agents[0]
-
-    def observation_space(self, agent: str) -> spaces.Dict:
-        try:
-            return self.observation_spaces[agent]
-        except KeyError:
-            raise InvalidActionError(f"unknown agent {agent!r}") from None
-
-    def action_space(self, agent: str) -> spaces.Discrete:
-        try:
-            return self.action_spaces[agent]
-        except KeyError:
-            raise InvalidActionError(f"unknown agent {agent!r}") from None
 
     # ----------------------------------------------------------------- API
     def reset(self, seed: int | None = None, options: dict | None = None) -> None:
@@ -251,17 +207,3 @@ class RoundRobinAECEnv(AECEnv):
             self.truncations[a] = truncated
             self.infos[a] = info
         self._begin_round()
-
-    def state(self) -> np.ndarray:
-        return self.lattice.state_crop(0, self._state_hw[1], self._state_hw[0])
-
-    def render(self) -> np.ndarray | str | None:
-        return self._painter.render(self.lattice, self.render_mode)
-
-    def close(self) -> None:
-        self._painter.close()
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_painter"] = WorldPainter(self._painter.cell_px)
-        return state

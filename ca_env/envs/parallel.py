@@ -76,7 +76,91 @@ def validate_actions(actions: Any, agents: list[str], index: dict[str, int], num
     return arr
 
 
-class LatticeParallelEnv(ParallelEnv):
+class LatticeAgents:
+    """What the parallel and the AEC view share: the lattice, its agents, spaces and pictures.
+
+    Both views take the same arguments (documented on :class:`LatticeParallelEnv`); only how
+    a round is played differs.
+    """
+
+    def __init__(
+        self,
+        shape: str = "10x5",
+        terrain: str = "flat",
+        scheduler: str = "round-robin",
+        obs_range: int = 2,
+        num_states: int = 1,
+        progress_weight: float = 1.0,
+        split_penalty: float = 1.0,
+        terminate_on_split: bool = False,
+        check_connectivity: bool = True,
+        max_cycles: int = 500,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = EnvConfig(
+            shape=shape,
+            terrain=terrain,
+            scheduler=scheduler,
+            obs_range=obs_range,
+            num_states=num_states,
+            progress_weight=progress_weight,
+            split_penalty=split_penalty,
+            terminate_on_split=terminate_on_split,
+            check_connectivity=check_connectivity,
+        ).validated()
+        if int(max_cycles) < 1:
+            raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
+        self.max_cycles = int(max_cycles)
+        self.render_mode = check_render_mode(render_mode)
+        self._seeds = SeedStream()
+        self.lattice = LatticeBatch(self.config, batch=1, seed=0)
+        n = self.lattice.world.modules
+        self.possible_agents = [f"module_{i}" for i in range(n)]
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.observation_spaces = {
+            a: spaces.Dict(
+                {
+                    "observation": spaces.Box(0, 1, self.config.obs_shape, dtype=np.int8),
+                    "action_mask": spaces.Box(0, 1, (self.config.num_actions,), dtype=np.int8),
+                }
+            )
+            for a in self.possible_agents
+        }
+        self.action_spaces = {a: spaces.Discrete(self.config.num_actions) for a in self.possible_agents}
+        _, depth, height, width = self.lattice.world.cells.shape
+        self._state_hw = (height, width)
+        self.state_space = spaces.Box(0, MODULE + num_states - 1, (depth, height, width), dtype=np.uint8)
+        self._painter = WorldPainter()
+
+    def observation_space(self, agent: str) -> spaces.Dict:
+        try:
+            return self.observation_spaces[agent]
+        except KeyError:
+            raise InvalidActionError(f"unknown agent {agent!r}") from None
+
+    def action_space(self, agent: str) -> spaces.Discrete:
+        try:
+            return self.action_spaces[agent]
+        except KeyError:
+            raise InvalidActionError(f"unknown agent {agent!r}") from None
+
+    def state(self) -> np.ndarray:
+        return self.lattice.state_crop(0, self._state_hw[1], self._state_hw[0])
+
+    def render(self) -> np.ndarray | str | None:
+        return self._painter.render(self.lattice, self.render_mode)
+
+    def close(self) -> None:
+        self._painter.close()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_painter"] = WorldPainter(self._painter.cell_px)
+        return state
+
+
+class LatticeParallelEnv(LatticeAgents, ParallelEnv):
     """Decentralized locomotion of a self-reconfigurable lattice robot, every module an agent.
 
     ## Description
@@ -175,55 +259,11 @@ class LatticeParallelEnv(ParallelEnv):
         max_cycles: int = 500,
         render_mode: str | None = None,
     ) -> None:
-        self.config = EnvConfig(
-            shape=shape,
-            terrain=terrain,
-            scheduler=scheduler,
-            obs_range=obs_range,
-            num_states=num_states,
-            progress_weight=progress_weight,
-            split_penalty=split_penalty,
-            terminate_on_split=terminate_on_split,
-            check_connectivity=check_connectivity,
-        ).validated()
-        if int(max_cycles) < 1:
-            raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
-        self.max_cycles = int(max_cycles)
-        self.render_mode = check_render_mode(render_mode)
-        self._seeds = SeedStream()
-        self.lattice = LatticeBatch(self.config, batch=1, seed=0)
-        n = self.lattice.world.modules
-        self.possible_agents = [f"module_{i}" for i in range(n)]
-        self.agents: list[str] = []
-        self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        self._observation_spaces = {
-            a: spaces.Dict(
-                {
-                    "observation": spaces.Box(0, 1, self.config.obs_shape, dtype=np.int8),
-                    "action_mask": spaces.Box(0, 1, (self.config.num_actions,), dtype=np.int8),
-                }
-            )
-            for a in self.possible_agents
-        }
-        self._action_spaces = {a: spaces.Discrete(self.config.num_actions) for a in self.possible_agents}
-        _, depth, height, width = self.lattice.world.cells.shape
-        self._state_hw = (height, width)
-        self.state_space = spaces.Box(0, MODULE + num_states - 1, (depth, height, width), dtype=np.uint8)
-        self._painter = WorldPainter()
+        LatticeAgents.__init__(
+            self, shape, terrain, scheduler, obs_range, num_states, progress_weight, split_penalty,
+            terminate_on_split, check_connectivity, max_cycles, render_mode,
+        )  # fmt: skip
         self._obs, self._mask, self._legal = self.lattice.observe()
-
-    # ----------------------------------------------------------------- spaces
-    def observation_space(self, agent: str) -> spaces.Dict:
-        try:
-            return self._observation_spaces[agent]
-        except KeyError:
-            raise InvalidActionError(f"unknown agent {agent!r}") from None
-
-    def action_space(self, agent: str) -> spaces.Discrete:
-        try:
-            return self._action_spaces[agent]
-        except KeyError:
-            raise InvalidActionError(f"unknown agent {agent!r}") from None
 
     # ----------------------------------------------------------------- API
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
@@ -264,9 +304,6 @@ class LatticeParallelEnv(ParallelEnv):
             a: {"observation": obs[i], "action_mask": mask[i]} for i, a in enumerate(self.possible_agents)
         }
 
-    def state(self) -> np.ndarray:
-        return self.lattice.state_crop(0, self._state_hw[1], self._state_hw[0])
-
     def categories(self) -> np.ndarray:
         """(N, 2r+1, 2r+1) uint8 cell categories every module sees now (what policies read)."""
         return categories_from_observation(self._obs[0], self.config.num_states)
@@ -274,14 +311,3 @@ class LatticeParallelEnv(ParallelEnv):
     def legal_moves(self) -> np.ndarray:
         """(N,) int64 9-bit legal-move masks of the current observations."""
         return self._legal[0].copy()
-
-    def render(self) -> np.ndarray | str | None:
-        return self._painter.render(self.lattice, self.render_mode)
-
-    def close(self) -> None:
-        self._painter.close()
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_painter"] = WorldPainter(self._painter.cell_px)
-        return state
