@@ -76,25 +76,10 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         "is_parallelizable": False,
     }
 
-    def __init__(
-        self,
-        shape: str = "10x5",
-        terrain: str = "flat",
-        scheduler: str = "round-robin",
-        obs_range: int = 2,
-        num_states: int = 1,
-        progress_weight: float = 1.0,
-        split_penalty: float = 1.0,
-        terminate_on_split: bool = False,
-        check_connectivity: bool = True,
-        max_cycles: int = 500,
-        render_mode: str | None = None,
-    ) -> None:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        """Arguments as :class:`LatticeAgents` (listed under ## Arguments)."""
         AECEnv.__init__(self)
-        LatticeAgents.__init__(
-            self, shape, terrain, scheduler, obs_range, num_states, progress_weight, split_penalty,
-            terminate_on_split, check_connectivity, max_cycles, render_mode,
-        )  # fmt: skip
+        LatticeAgents.__init__(self, *args, **kwargs)
         n = self.lattice.world.modules
         self._wpos = np.empty((1, n, 3), dtype=np.int64)
         self._stack = np.empty(n, dtype=np.int64)
