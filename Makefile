@@ -21,8 +21,9 @@ run: $(STAMP)  ## benchmark the reference policies, write the leaderboard and pi
 
 # Two pytest workers on two cores: each runs numba single-threaded, and OpenMP threads sleep
 # rather than spin while they wait (spinning teams on shared cores lose most of their time).
-test: $(STAMP)  ## the test suite (lint first: it is cheap)
+test: $(STAMP)  ## the test suite (lint and type check first: they are cheap)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 	OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/python -m pytest -q -n 2
 
 lint: $(STAMP)

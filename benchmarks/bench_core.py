@@ -24,11 +24,12 @@ import numba  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from ca_env.core.simulator import Simulator  # noqa: E402
+from ca_env.rulelang import load_rules
 
 
 def time_core(shape: str, batch: int, seconds: float, connectivity: bool = True) -> tuple[float, float]:
     """(module-updates per second, microseconds per round per world)."""
-    sim = Simulator("five", shape=shape, batch=batch, seed=0, check_connectivity=connectivity)
+    sim = Simulator(load_rules("five"), shape=shape, batch=batch, seed=0, check_connectivity=connectivity)
     sim.run(3)  # compile and warm up
     n = sim.world.modules
     rounds = 8

@@ -1,6 +1,13 @@
 """ca_env: decentralized control of self-reconfigurable lattice robots."""
 
-from ca_env.registration import install_pettingzoo_registration, make, make_aec, make_vec, register, registry
+from ca_env.envs.registration import (
+    install_pettingzoo_registration,
+    make,
+    make_aec,
+    make_vec,
+    register,
+    registry,
+)
 
 __version__ = "0.1.0"
 

@@ -1,4 +1,4 @@
-"""The ``ca-env`` command line. Each sub-command lives in its own ``add_*_parser`` function.
+"""The ``ca-env`` command line: the table :data:`SUBCOMMANDS` names every sub-command.
 
 Bad input (a malformed rule file, an impossible shape, an unknown terrain, an out-of-range
 argument) prints one line ``ca-env: error: ...`` and exits with status 2.
@@ -33,7 +33,7 @@ def _positive(name: str) -> Callable[[str], int]:
 
 
 def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
-    from ca_env.terrain import terrain_spec_help
+    from ca_env.core.terrain import terrain_spec_help
 
     p = sub.add_parser(
         "simulate",
@@ -54,11 +54,16 @@ def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from ca_env.core.render import frame_ranges, render_ascii, render_rgb, save_gif
     from ca_env.core.simulator import Simulator
-    from ca_env.render import frame_ranges, render_ascii, render_rgb, save_gif
+    from ca_env.rulelang import load_rules
 
     sim = Simulator(
-        args.rules, shape=args.shape, terrain=args.terrain, scheduler=args.scheduler, seed=args.seed
+        load_rules(args.rules),
+        shape=args.shape,
+        terrain=args.terrain,
+        scheduler=args.scheduler,
+        seed=args.seed,
     )
     world = sim.world
     if args.gif:
@@ -107,26 +112,40 @@ class _OneLineErrorParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"ca-env: error: {self.prog}: {message}\n")
 
 
+def _add_verify_parser(sub: argparse._SubParsersAction) -> None:
+    from ca_env.verify import add_parser
+
+    add_parser(sub)
+
+
+def _add_bench_parser(sub: argparse._SubParsersAction) -> None:
+    from ca_env.bench.cli import add_bench_parser
+
+    add_bench_parser(sub)
+
+
+#: Every sub-command and the function that registers its parser (each sets its own handler).
+SUBCOMMANDS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
+    "simulate": add_simulate_parser,
+    "verify": _add_verify_parser,
+    "bench": _add_bench_parser,
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _OneLineErrorParser(prog="ca-env", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    add_simulate_parser(sub)
-    for name in _EXTRA_COMMANDS:
-        module = __import__(f"ca_env.{name}", fromlist=["add_parser"])
-        module.add_parser(sub)
+    for add in SUBCOMMANDS.values():
+        add(sub)
     return parser
-
-
-#: Modules under ``ca_env`` that contribute a sub-command through ``add_parser(sub)``.
-_EXTRA_COMMANDS: tuple[str, ...] = ("verify", "bench")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from ca_env.core.terrain import TerrainError
     from ca_env.core.world import ShapeError
     from ca_env.rulelang import RuleFileError
-    from ca_env.terrain import TerrainError
 
     try:
         return int(args.handler(args) or 0)

@@ -28,8 +28,8 @@ import numpy as np
 from ca_env.core.geometry import EMPTY, MODULE, OBSTACLE
 from ca_env.core.rng import PyRng, seed_states
 from ca_env.core.simulator import RunSummary
+from ca_env.core.terrain import Terrain, parse_terrain
 from ca_env.rulelang import RuleSet, load_rules
-from ca_env.terrain import Terrain, parse_terrain
 
 Pos = tuple[int, int, int]
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from ca_env.bench import scoring
-from ca_env.bench.evaluate import evaluate, policy_digest, resolve_policy, uses_fast_path
+from ca_env.bench.protocol import evaluate, policy_digest, resolve_policy, uses_fast_path
 from ca_env.bench.report import build_board, format_table
 from ca_env.bench.runner import Cell, evaluate_cell, run_suite
 from ca_env.bench.scoring import Trace, measure
@@ -19,6 +19,7 @@ from ca_env.bench.suite import SUITES, Suite, get_suite, suite_hash
 from ca_env.cli import main
 from ca_env.core.simulator import Simulator
 from ca_env.policies import RulePolicy
+from ca_env.rulelang import load_rules
 
 V0 = get_suite("v0")
 
@@ -97,9 +98,9 @@ def test_many_splits_penalty_is_capped() -> None:
 
 # ---------------------------------------------------------------- the suite
 def test_suite_v0_covers_the_brief() -> None:
+    from ca_env.core.terrain import parse_terrain
     from ca_env.core.world import parse_shape
-    from ca_env.registration import registry
-    from ca_env.terrain import parse_terrain
+    from ca_env.envs.registration import registry
 
     names = {t.name for t in V0.tasks}
     assert len(names) == len(V0.tasks)
@@ -117,7 +118,7 @@ def test_suite_v0_covers_the_brief() -> None:
 
 
 def test_task_records_make_their_environments() -> None:
-    from ca_env.registration import make
+    from ca_env.envs.registration import make
 
     for name in ("flat-3x2", "mixed", "layers-10x5x5"):
         task = V0.task(name)
@@ -167,7 +168,7 @@ def test_round_by_round_trace_agrees_with_simulator_counters() -> None:
     connected share equal the kernel's own counters (five splits over bumps)."""
     task = dataclasses.replace(V0.task("bumps-h2"), kwargs={**V0.task("bumps-h2").kwargs, "max_cycles": 400})
     result = evaluate(resolve_policy("five"), task, seed=0)
-    sim = Simulator("five", shape=task.shape, terrain=task.resolved_terrain(), seed=0)
+    sim = Simulator(load_rules("five"), shape=task.shape, terrain=task.resolved_terrain(), seed=0)
     sim.run(task.rounds)
     s = sim.summary()
     m = result.metrics
@@ -181,7 +182,7 @@ def test_round_by_round_trace_agrees_with_simulator_counters() -> None:
 
 def test_simulator_fast_path_agrees_with_policy_runner() -> None:
     """The compiled fast path and the exact executor give the same cell on one task."""
-    from ca_env.executor import PolicyRunner
+    from ca_env.policies.runner import PolicyRunner
 
     class SlowRules(RulePolicy):  # same rules, but act() overridden: must go through the executor
         def act(self, neighbourhoods, legal, rng):  # noqa: ANN001, ANN201

@@ -12,6 +12,7 @@ from PIL import Image
 
 from ca_env.cli import main
 from ca_env.core.simulator import Simulator
+from ca_env.rulelang import load_rules
 
 JSON_KEYS = {"modules", "rounds", "velocity", "moves", "disconnected_round", "deadlock_round"}
 
@@ -32,7 +33,7 @@ def test_json_output_matches_simulator(capsys: pytest.CaptureFixture[str]) -> No
     assert code == 0 and err == ""
     data = json.loads(out)
     assert JSON_KEYS <= data.keys()
-    sim = Simulator("five", shape="3x2", seed=3)
+    sim = Simulator(load_rules("five"), shape="3x2", seed=3)
     sim.run(200)
     s = sim.summary()
     assert data["modules"] == 6 and data["rounds"] == 200

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from reference_sim import ReferenceSim, assert_same_run, available_rule_sets, terrain_specs
 
 from ca_env.core.simulator import Simulator
+from ca_env.rulelang import load_rules
 
 RULE_SETS = available_rule_sets()
 SCHEDULERS = ["round-robin", "async", "sync"]
@@ -21,7 +22,13 @@ SCHEDULERS = ["round-robin", "async", "sync"]
 def run_both(rules: str, shape: str, terrain: str, scheduler: str, seed: int, batch: int, chunks: list[int]):
     """Run the fast core in the given chunks of rounds and the reference for the total."""
     sim = Simulator(
-        rules, shape=shape, terrain=terrain, batch=batch, scheduler=scheduler, seed=seed, log_capacity=200_000
+        load_rules(rules),
+        shape=shape,
+        terrain=terrain,
+        batch=batch,
+        scheduler=scheduler,
+        seed=seed,
+        log_capacity=200_000,
     )
     for rounds in chunks:
         sim.run(rounds)
@@ -77,7 +84,7 @@ def test_long_walk_over_terrain_recentres_window() -> None:
 
 def test_split_robot_grows_window_async() -> None:
     """Async splits the robot; the pieces drift apart until the window must grow."""
-    sim = Simulator("five", shape="3x2", terrain="flat", batch=1, scheduler="async", seed=1)
+    sim = Simulator(load_rules("five"), shape="3x2", terrain="flat", batch=1, scheduler="async", seed=1)
     width = sim.world.cells.shape[-1]
     sim, refs = run_both("five", "3x2", "flat", "async", seed=1, batch=2, chunks=[100, 250])
     assert refs[0].summary().disconnected_round is not None

@@ -15,13 +15,15 @@ from pettingzoo.utils.conversions import parallel_to_aec
 
 import ca_env
 from ca_env.core import kernels as K
+from ca_env.core.local import neighbourhoods
+from ca_env.core.observe import categories_from_observation, legal_bits_from_mask, one_hot
 from ca_env.core.simulator import Simulator
 from ca_env.envs.agents import PolicyAgent
-from ca_env.envs.observe import categories_from_observation, legal_bits_from_mask, one_hot
 from ca_env.envs.parallel import InvalidActionError
 from ca_env.envs.rendering import record_gif
-from ca_env.executor import PolicyRunner, neighbourhoods
 from ca_env.policies import RulePolicy
+from ca_env.policies.runner import PolicyRunner
+from ca_env.rulelang import load_rules
 
 IDS = sorted(ca_env.registry)
 
@@ -137,7 +139,7 @@ def test_exact_semantics_aec_matches_policy_runner_and_simulator(seed):
     env = ca_env.make_aec("ca_env/Locomotion-v0", max_cycles=rounds)
     env.reset(seed=seed)
     rng = np.random.default_rng(0)
-    sim = Simulator("five", shape="10x5", seed=seed)
+    sim = Simulator(load_rules("five"), shape="10x5", seed=seed)
     runner = PolicyRunner(RulePolicy("five"), shape="10x5", seed=seed)
     rounds_seen = 0
     for _agent in env.agent_iter():
@@ -169,7 +171,7 @@ def test_parallel_env_with_rule_policy_is_the_sync_scheduler():
     while env.agents:
         obs, rew, *_ = env.step(agent(obs))
         total += rew["module_0"]
-    sim = Simulator("five", shape="10x5", seed=2, scheduler="sync")
+    sim = Simulator(load_rules("five"), shape="10x5", seed=2, scheduler="sync")
     sim.run(rounds)
     np.testing.assert_array_equal(env.lattice.world.pos, sim.world.pos)
     assert total == pytest.approx(sim.summary().displacement)

@@ -149,8 +149,9 @@ def test_sb3_ppo_and_maskable_ppo_train():
 
 
 def test_serial_threaded_and_core_kernel_agree():
-    """The fused env step == kernels.execute_actions (the core's RL step), serial or threaded."""
+    """The fused env step == step.execute_actions (the core's RL step), serial or threaded."""
     from ca_env.core import kernels as K
+    from ca_env.core.step import execute_actions
     from ca_env.envs.batched import EnvConfig, LatticeBatch
 
     cfg = EnvConfig(shape="6x4", terrain="step:x=10,h=2")
@@ -165,7 +166,7 @@ def test_serial_threaded_and_core_kernel_agree():
         out_t = threaded.step(actions, legal)
         w = core.world
         moves = np.where((legal >> actions) & 1, actions, 0)
-        K.execute_actions(
+        execute_actions(
             w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, np.zeros((5, 0, 4), np.int64), moves,
             np.full(moves.shape, -1, np.int64), w.tmap, w.terrain.x_min, w.terrain.y_min, w.radius_x, w.radius_y, True,
         )  # fmt: skip

@@ -7,9 +7,11 @@ import pytest
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import DIRECTIONS
+from ca_env.core.local import neighbourhoods
 from ca_env.core.simulator import Simulator
-from ca_env.executor import PolicyRunner, neighbourhoods
 from ca_env.policies import Decision, Policy, RandomLegalPolicy, RulePolicy, StayPolicy
+from ca_env.policies.runner import PolicyRunner
+from ca_env.rulelang import load_rules
 
 CASES = [
     ("five", "flat", "10x5"),
@@ -24,7 +26,7 @@ CASES = [
 @pytest.mark.parametrize(("rules", "terrain", "shape"), CASES)
 def test_rule_policy_reproduces_the_kernel_move_by_move(rules, terrain, shape, scheduler):
     kwargs = dict(shape=shape, terrain=terrain, batch=3, seed=11, scheduler=scheduler, log_capacity=20_000)
-    sim = Simulator(rules, **kwargs)
+    sim = Simulator(load_rules(rules), **kwargs)
     run = PolicyRunner(RulePolicy(rules), **kwargs)
     sim.run(150)
     run.run(150)

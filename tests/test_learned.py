@@ -19,11 +19,12 @@ if str(REPO) not in sys.path:
 
 from ca_env.core.geometry import NUM_ACTIONS  # noqa: E402
 from ca_env.core.simulator import Simulator  # noqa: E402
-from ca_env.executor import PolicyRunner  # noqa: E402
-from ca_env.learned import CONFIG_MEMBER, CheckpointError, LearnedPolicy  # noqa: E402
 from ca_env.policies import RulePolicy, make_policy  # noqa: E402
+from ca_env.policies.checkpoint import CONFIG_MEMBER, CheckpointError  # noqa: E402
+from ca_env.policies.learned import LearnedPolicy  # noqa: E402
+from ca_env.policies.runner import PolicyRunner  # noqa: E402
+from ca_env.policies.table import LookupTablePolicy, legal_masks_of, neighbourhood_space  # noqa: E402
 from ca_env.rulelang import load_rules  # noqa: E402
-from ca_env.tabulate import LookupTablePolicy, legal_masks_of, neighbourhood_space  # noqa: E402
 from train import common  # noqa: E402
 from train.maskable_ppo import Config  # noqa: E402
 
@@ -122,7 +123,7 @@ def test_network_and_compiled_rules_give_the_same_run(checkpoint: Path, tmp_path
     path = LookupTablePolicy.from_policy(policy).save_rules(tmp_path / "tiny.rules")
     runner = PolicyRunner(policy, shape="4x3", batch=3, seed=1, check_connectivity=True)
     runner.run(30)
-    sim = Simulator(str(path), shape="4x3", batch=3, scheduler="round-robin", seed=1)
+    sim = Simulator(load_rules(str(path)), shape="4x3", batch=3, scheduler="round-robin", seed=1)
     sim.run(30)
     for a, b in zip(runner.summaries(), sim.summaries(), strict=True):
         assert (a.displacement, a.moves, a.disconnected_round) == (
@@ -208,7 +209,7 @@ class _RandomShielded(LearnedPolicy):
         self.name, self.radius, self.num_states, self.deterministic = "random-shielded", 1, 1, False
 
     def act(self, neighbourhoods, legal, rng):
-        from ca_env.learned import safe_move_masks
+        from ca_env.core.local import safe_move_masks
         from ca_env.policies import Decision
 
         allowed = legal & safe_move_masks(neighbourhoods)
@@ -227,11 +228,11 @@ def test_shield_safe_moves_never_split_a_robot() -> None:
 
 def test_shield_allows_every_move_of_the_five_rule_set() -> None:
     """The 5-rule set never needs a move the shield forbids (so the shield costs it nothing)."""
-    from ca_env.learned import safe_move_masks
+    from ca_env.core.local import safe_move_masks
 
     runner = PolicyRunner("five", shape="10x5", batch=2, seed=0)
     policy = runner.policy
-    from ca_env.executor import neighbourhoods
+    from ca_env.core.local import neighbourhoods
 
     for _ in range(40):
         w = runner.world
@@ -245,7 +246,7 @@ def test_shield_allows_every_move_of_the_five_rule_set() -> None:
 
 
 def test_shielded_checkpoint_masks_unsafe_moves(checkpoint: Path, space, tmp_path: Path) -> None:
-    from ca_env.learned import safe_move_masks
+    from ca_env.core.local import safe_move_masks
 
     with zipfile.ZipFile(checkpoint) as zin, zipfile.ZipFile(tmp_path / "shielded.zip", "w") as zout:
         for item in zin.namelist():

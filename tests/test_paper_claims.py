@@ -16,12 +16,15 @@ import numpy as np
 import pytest
 
 from ca_env.core.simulator import Simulator
+from ca_env.rulelang import load_rules
 
 
 def run(
     rules: str, shape: str, terrain: str = "flat", batch: int = 16, rounds: int = 1000, **kw
 ) -> Simulator:
-    sim = Simulator(rules, shape=shape, terrain=terrain, batch=batch, seed=kw.pop("seed", 0), **kw)
+    sim = Simulator(
+        load_rules(rules), shape=shape, terrain=terrain, batch=batch, seed=kw.pop("seed", 0), **kw
+    )
     sim.run(rounds)
     return sim
 

@@ -17,8 +17,9 @@ from ca_env.core import kernels as K
 from ca_env.core.geometry import MODULE
 from ca_env.core.rng import seed_states
 from ca_env.core.simulator import Simulator
+from ca_env.core.terrain import parse_terrain
 from ca_env.core.world import Shape, WorldBatch
-from ca_env.terrain import parse_terrain
+from ca_env.rulelang import load_rules
 
 RULE_SETS = available_rule_sets()
 SCHEDULERS = ["round-robin", "async", "sync"]
@@ -70,7 +71,9 @@ def assert_world_sound(world: WorldBatch, n_modules: int, check_stats: bool) -> 
 @given(run=runs())
 def test_invariants_hold_during_runs(run) -> None:
     rules, shape, terrain, scheduler, seed, batch, chunks = run
-    sim = Simulator(rules, shape=shape, terrain=terrain, batch=batch, scheduler=scheduler, seed=seed)
+    sim = Simulator(
+        load_rules(rules), shape=shape, terrain=terrain, batch=batch, scheduler=scheduler, seed=seed
+    )
     n = sim.world.modules
     assert_world_sound(sim.world, n, check_stats=False)
     for rounds in chunks:
@@ -84,7 +87,13 @@ def test_every_logged_move_is_legal_and_first_match(run) -> None:
     """Replay each world's move log on a reference world, checking each move before making it."""
     rules, shape, terrain, scheduler, seed, batch, chunks = run
     sim = Simulator(
-        rules, shape=shape, terrain=terrain, batch=batch, scheduler=scheduler, seed=seed, log_capacity=100_000
+        load_rules(rules),
+        shape=shape,
+        terrain=terrain,
+        batch=batch,
+        scheduler=scheduler,
+        seed=seed,
+        log_capacity=100_000,
     )
     start = sim.world.copy()
     for rounds in chunks:

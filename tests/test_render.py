@@ -8,7 +8,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from ca_env.render import (
+from ca_env.core.render import (
     COLOR_FLOOR,
     COLOR_FREE,
     COLOR_GAP,
@@ -20,7 +20,7 @@ from ca_env.render import (
     render_rgb,
     save_gif,
 )
-from ca_env.terrain import parse_terrain
+from ca_env.core.terrain import parse_terrain
 
 FLAT = parse_terrain("flat")
 

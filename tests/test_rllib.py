@@ -20,13 +20,13 @@ from ray.rllib.env.env_context import EnvContext  # noqa: E402
 from ray.rllib.env.multi_agent_env import MultiAgentEnv  # noqa: E402
 from ray.rllib.utils.pre_checks.env import check_multiagent_environments  # noqa: E402
 
+from ca_env.envs.registration import make  # noqa: E402
 from ca_env.envs.rllib import (  # noqa: E402
     SHARED_MODULE,
     LatticeMultiAgentEnv,
     register_rllib_envs,
     shared_policy_mapping,
 )
-from ca_env.registration import make  # noqa: E402
 
 SMALL = {"shape": "3x2", "max_cycles": 12, "obs_range": 1}
 

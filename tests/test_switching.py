@@ -14,9 +14,9 @@ import pytest
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
-from ca_env.executor import PolicyRunner
 from ca_env.policies import RulePolicy
-from ca_env.switching import ACTIVE, RING, SETTLED, SwitchingPolicy, simple_move_table
+from ca_env.policies.runner import PolicyRunner
+from ca_env.policies.switching import ACTIVE, RING, SETTLED, SwitchingPolicy, simple_move_table
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "rules" / "tools"))
 from eval_switching import mixed_terrain, run_course  # noqa: E402
@@ -173,7 +173,7 @@ def test_stacked_layers_over_bumps_stay_together():
     """Layers touch only through overlapping cells: if some layer kept the slower 8-rule mode
     after the bumps, the layers would drift apart in x and split (the old switcher: 2 of 3 seeds
     of the benchmark's layers-10x5x5-bumps). All 3 seeds of that task, as the benchmark plays it."""
-    from ca_env.bench.evaluate import evaluate
+    from ca_env.bench.protocol import evaluate
     from ca_env.bench.suite import get_suite
 
     task = get_suite("v0").task("layers-10x5x5-bumps")

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ca_env.policies import Decision, Policy, RulePolicy
+from ca_env.policies.table import LookupTablePolicy, legal_masks_of, neighbourhood_space
 from ca_env.rulelang import parse_rules
-from ca_env.tabulate import LookupTablePolicy, legal_masks_of, neighbourhood_space
 
 
 class _PreferEast(Policy):

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ca_env.terrain import Terrain, TerrainError, parse_terrain, terrain_spec_help
+from ca_env.core.terrain import Terrain, TerrainError, parse_terrain, terrain_spec_help
 
 ALL_SPECS = [
     "flat",

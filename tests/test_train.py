@@ -17,7 +17,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from ca_env.learned import CONFIG_MEMBER, LearnedPolicy  # noqa: E402
+from ca_env.policies.checkpoint import CONFIG_MEMBER  # noqa: E402
+from ca_env.policies.learned import LearnedPolicy  # noqa: E402
 from ca_env.rulelang import load_rules  # noqa: E402
 from train import common, curriculum, maskable_ppo, ppo  # noqa: E402
 
@@ -120,12 +121,12 @@ def test_width_penalty_charges_stretching() -> None:
     n = shaped.get_attr("modules")[0]
     grew = 0
     for _ in range(10):
-        x = shaped.venv.venv.lattice.world.pos[:, :, 0].copy()
+        x = shaped.venv.lattice.world.pos[:, :, 0].copy()
         masks = shaped.env_method("action_masks")
         actions = np.array([rng.choice(np.flatnonzero(m)) for m in masks])
         _, r_shaped, _, _ = shaped.step(actions)
         _, r_plain, _, _ = plain.step(actions)
-        x_after = shaped.venv.venv.lattice.world.pos[:, :, 0]
+        x_after = shaped.venv.lattice.world.pos[:, :, 0]
         growth = (x_after.max(1) - x_after.min(1)) - (x.max(1) - x.min(1))
         grew += int((growth != 0).sum())
         expected = r_plain.reshape(-1, n)[:, 0] - 2.0 * growth
@@ -181,7 +182,7 @@ def test_spaced_shielded_training_rounds_never_split() -> None:
     for _ in range(200):
         masks = np.array(env.env_method("action_masks"))
         movers = masks[:, 1:].any(axis=1).reshape(cfg.num_worlds, -1)
-        pos = env.venv.venv.lattice.world.pos[:, :, :2]  # MoveFilter -> LatticeVecEnv
+        pos = env.venv.lattice.world.pos[:, :, :2]  # VecMonitor -> LatticeVecEnv
         for b in np.flatnonzero(movers.any(axis=1)):  # one (x mod 3, y mod 3) class per world
             assert len({tuple(p) for p in pos[b][movers[b]] % 3}) == 1
         actions = np.array([rng.choice(np.flatnonzero(m)) for m in masks])

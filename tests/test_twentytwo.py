@@ -82,7 +82,9 @@ def test_invariant_every_neighbourhood():
 
 
 def _cross(shape: str, terrain: str, goal: int, seeds: int, budget: int, scheduler="round-robin"):
-    sim = Simulator("twentytwo", shape=shape, terrain=terrain, batch=seeds, seed=1, scheduler=scheduler)
+    sim = Simulator(
+        load_rules("twentytwo"), shape=shape, terrain=terrain, batch=seeds, seed=1, scheduler=scheduler
+    )
     done = np.full(seeds, -1)
     while sim.rounds < budget and (done < 0).any():
         sim.run(10)
@@ -120,7 +122,7 @@ def test_eight_rule_terrains_and_more(terrain):
 
 
 def test_flat_never_splits_nor_deadlocks_nor_drifts_west():
-    sim = Simulator("twentytwo", shape="10x5", batch=32, seed=3)
+    sim = Simulator(load_rules("twentytwo"), shape="10x5", batch=32, seed=3)
     sim.run(1000)
     for s in sim.summaries():
         assert s.disconnected_round is None and s.deadlock_round is None

@@ -12,9 +12,9 @@ import pytest
 
 from ca_env.cli import main
 from ca_env.core.simulator import Simulator
+from ca_env.core.terrain import parse_terrain
 from ca_env.core.world import parse_shape
 from ca_env.rulelang import load_rules, parse_rules
-from ca_env.terrain import parse_terrain
 from ca_env.verify import HOLDS, UNKNOWN_BOUND, VIOLATED, Explorer, TerrainZones, verify
 from ca_env.verify.graph import find_non_progress_cycle, strongly_connected
 
@@ -120,7 +120,7 @@ def test_simulator_round_ends_are_reachable_states():
     explorer = Explorer(rules, parse_shape("3x3"), parse_terrain("flat"), "round-robin")
     ex = explorer.explore()
     reachable = set(ex.keys)
-    sim = Simulator(rules, shape="3x3", batch=4, seed=3)
+    sim = Simulator(load_rules(rules), shape="3x3", batch=4, seed=3)
     for _ in range(60):
         sim.run(1)
         for b in range(4):
@@ -133,7 +133,7 @@ def test_simulator_round_ends_are_reachable_states():
 
 
 def test_async_split_is_what_the_simulator_sees():
-    sim = Simulator("five", shape="3x2", batch=32, scheduler="async", seed=1)
+    sim = Simulator(load_rules("five"), shape="3x2", batch=32, scheduler="async", seed=1)
     sim.run(200)
     assert any(s.disconnected_round is not None for s in sim.summaries())
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from ca_env.core import kernels as K
 from ca_env.core.simulator import Simulator
+from ca_env.rulelang import load_rules
 
 
 def test_hundred_thousand_rounds_keep_the_window_bounded() -> None:
-    sim = Simulator("five", shape="3x2", batch=1, seed=0)
+    sim = Simulator(load_rules("five"), shape="3x2", batch=1, seed=0)
     shape_before = sim.world.cells.shape
     sim.run(100_000)
     s = sim.summary()

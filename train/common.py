@@ -5,7 +5,7 @@ each in the cleanrl manner; only the plumbing that would otherwise be copied liv
 
 A checkpoint is the SB3 zip plus a member ``ca_env.json`` inside it (and the same JSON beside
 it as ``<name>.json``) holding the algorithm, the env kwargs the network was trained on and the
-whole training config, so :mod:`ca_env.learned` can rebuild the exact observation encoding.
+whole training config, so :mod:`ca_env.policies.learned` can rebuild the exact observation encoding.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import subprocess
 import sys
 import textwrap
 import time
-import zipfile
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
@@ -30,7 +29,7 @@ import numpy as np
 # Spinning OpenMP workers lose most of their time on shared cores (see ca_env/envs/vec.py).
 os.environ.setdefault("OMP_WAIT_POLICY", "passive")
 
-from ca_env.learned import CHECKPOINT_FORMAT, CONFIG_MEMBER  # noqa: E402
+from ca_env.policies.checkpoint import CHECKPOINT_FORMAT, write_checkpoint_meta  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 C = TypeVar("C")
@@ -43,7 +42,7 @@ class TrainConfig:
     exp_name: str = "ppo"
     """name of the experiment (part of the run name)"""
     env_id: str = "ca_env/Locomotion-v0"
-    """registered env id (``ca_env.registration``); the fields below override its kwargs"""
+    """registered env id (``ca_env.envs.registration``); the fields below override its kwargs"""
     shape: str = "10x5"
     """robot start block WxH"""
     terrain: str = "flat"
@@ -62,12 +61,13 @@ class TrainConfig:
     """end a world's episode as soon as the robot splits"""
     shield: str = "local"
     """'local': also mask every move that could split the robot as far as its 3x3 window can tell
-    (``ca_env.learned.local_safety_table``), in training and in evaluation; 'none': legal masks only"""
+    (``ca_env.core.local.local_safety_table``), in training and in evaluation; 'none': legal masks only"""
     turns: str = "all"
     """'all': every module may move in every round (the env's semantics); 'spaced': in each round
     only the modules whose (x mod 3, y mod 3) is a randomly drawn class may move, so no mover sees
     another's change and each round is one valid sequential schedule (no split from two
-    neighbours moving at once, the failure the paper's round-robin semantics never has)"""
+    neighbours moving at once, the failure the paper's round-robin semantics never has); 'own': the
+    paper's schedule, each module acts on what it sees at its own turn (env schedule='turns')"""
     reward: str = "team"
     """'team': every module gets its world's reward (centroid displacement); 'local': each module
     gets the team reward plus progress_weight * (its own eastward step - the team's mean step),
@@ -116,9 +116,9 @@ class TrainConfig:
     progress_bar: bool = True
     """show SB3's progress bar (needs tqdm and rich)"""
     eval_rounds: int = 1000
-    """rounds of the closing evaluation with PolicyRunner (0 skips it)"""
+    """rounds of the closing evaluation, the benchmark's protocol (0 skips it)"""
     eval_batch: int = 16
-    """worlds of the closing evaluation"""
+    """seeds of the closing evaluation (one world each)"""
 
 
 # ----------------------------------------------------------------------------- config -> CLI
@@ -182,8 +182,24 @@ def net_arch(cfg: TrainConfig) -> list[int]:
 
 
 # ----------------------------------------------------------------------------- envs
+#: --turns -> the env's ``schedule``
+SCHEDULE_OF_TURNS = {"all": "round", "spaced": "spaced", "own": "turns"}
+
+
 def env_kwargs(cfg: TrainConfig, shape: str | None = None, terrain: str | None = None) -> dict[str, Any]:
-    """The kwargs that define what the network sees and is rewarded for."""
+    """The kwargs that define what the network sees and is rewarded for: the env does the rest
+    (schedule, shield and reward shaping are its options, see ca_env.envs.config.EnvConfig)."""
+    # a script whose config lacks a shaping field (train/rllib_ppo.py) gets the env's default
+    shield, turns, reward = (
+        getattr(cfg, k, d) for k, d in (("shield", "none"), ("turns", "all"), ("reward", "team"))
+    )
+    for flag, value, choices in (
+        ("--shield", shield, ("local", "none")),
+        ("--turns", turns, tuple(SCHEDULE_OF_TURNS)),
+        ("--reward", reward, ("team", "local")),
+    ):
+        if value not in choices:
+            raise ValueError(f"{flag} must be one of {', '.join(choices)}; got {value!r}")
     return {
         "shape": shape or cfg.shape,
         "terrain": terrain or cfg.terrain,
@@ -193,6 +209,11 @@ def env_kwargs(cfg: TrainConfig, shape: str | None = None, terrain: str | None =
         "split_penalty": cfg.split_penalty,
         "terminate_on_split": cfg.terminate_on_split,
         "max_cycles": cfg.max_cycles,
+        "schedule": SCHEDULE_OF_TURNS[turns],
+        "shield": shield,
+        "reward": reward,
+        "mover_split_penalty": getattr(cfg, "mover_split_penalty", 0.0) if reward == "local" else 0.0,
+        "width_penalty": getattr(cfg, "width_penalty", 0.0),
     }
 
 
@@ -202,154 +223,12 @@ def make_env(
     """The VecEnv over ``num_worlds`` worlds, wrapped in VecMonitor."""
     from stable_baselines3.common.vec_env import VecMonitor
 
-    from ca_env.registration import make_vec
+    from ca_env.envs.registration import make_vec
 
     env = make_vec(
         cfg.env_id, num_worlds=num_worlds or cfg.num_worlds, seed=cfg.seed, **env_kwargs(cfg, shape, terrain)
     )
-    if cfg.shield not in ("local", "none"):
-        raise ValueError(f"--shield must be 'local' or 'none', got {cfg.shield!r}")
-    if cfg.turns not in ("all", "spaced"):
-        raise ValueError(f"--turns must be 'all' or 'spaced', got {cfg.turns!r}")
-    if cfg.shield == "local" or cfg.turns == "spaced":
-        env = MoveFilter(env, shield=cfg.shield == "local", spaced=cfg.turns == "spaced", seed=cfg.seed)
-    if cfg.reward not in ("team", "local"):
-        raise ValueError(f"--reward must be 'team' or 'local', got {cfg.reward!r}")
-    if cfg.reward == "local" or cfg.width_penalty:
-        env = ShapedReward(
-            env,
-            cfg.progress_weight,
-            cfg.mover_split_penalty,
-            local=cfg.reward == "local",
-            width_penalty=cfg.width_penalty,
-        )
     return VecMonitor(env)
-
-
-def _vec_env_wrapper():
-    from stable_baselines3.common.vec_env import VecEnvWrapper
-
-    return VecEnvWrapper
-
-
-class MoveFilter(_vec_env_wrapper()):
-    """Masks (for MaskablePPO) and vetoes (turns into "stay", for plain PPO) moves on top of the
-    legal masks: with ``shield`` those failing the 3x3 local-connectivity test (the test
-    :class:`ca_env.learned.LearnedPolicy` applies when the checkpoint says ``shield: local``),
-    with ``spaced`` those of modules outside the round's class (see ``--turns``)."""
-
-    def __init__(self, venv, shield: bool = True, spaced: bool = False, seed: int = 0) -> None:
-        super().__init__(venv)
-        self.shield, self.spaced = shield, spaced
-        self._rng = np.random.default_rng(seed)
-        n = venv.num_worlds * venv.modules
-        self._b = np.repeat(np.arange(venv.num_worlds), venv.modules)
-        self._i = np.tile(np.arange(venv.modules), venv.num_worlds)
-        self._masks = np.ones((n, venv.action_space.n), dtype=bool)
-        self._refresh()
-
-    def _refresh(self) -> None:
-        from ca_env.executor import neighbourhoods
-        from ca_env.learned import safe_move_masks
-
-        world = self.venv.lattice.world
-        masks = self.venv.action_masks()
-        if self.shield:
-            safe = safe_move_masks(neighbourhoods(world, self._b, self._i, 1))
-            bits = ((safe[:, None] >> np.arange(9)) & 1).astype(bool)
-            masks = masks & np.tile(bits, (1, masks.shape[1] // 9))
-        if self.spaced:
-            cls = self._rng.integers(0, 3, size=(world.batch, 1, 2))  # one class per world
-            pos = world.pos[:, :, :2]
-            may_move = ((pos % 3) == cls).all(axis=2).reshape(-1)
-            masks = masks.copy()
-            masks[~may_move, 1:] = False
-        self._masks = masks
-
-    def action_masks(self) -> np.ndarray:
-        return self._masks
-
-    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
-        if method_name == "action_masks":
-            return list(self._masks[list(self.venv._get_indices(indices))])
-        return self.venv.env_method(method_name, *method_args, indices=indices, **method_kwargs)
-
-    def reset(self) -> np.ndarray:
-        obs = self.venv.reset()
-        self._refresh()
-        return obs
-
-    def step_async(self, actions: np.ndarray) -> None:
-        acts = np.asarray(actions).reshape(-1).astype(np.int64)
-        allowed = self._masks[np.arange(len(acts)), acts]
-        self.venv.step_async(np.where(allowed, acts, 0))
-
-    def step_wait(self):
-        out = self.venv.step_wait()
-        self._refresh()
-        return out
-
-
-class ShapedReward(_vec_env_wrapper()):
-    """Per-module credit on top of the team reward (``--reward local``).
-
-    Each module gets ``progress_weight * (its own eastward step - the team's mean step)`` (zero
-    mean over the team, so the team's total reward is unchanged by it) and, when the round ends
-    in a split, every module that tried a move this round is charged ``mover_split_penalty``:
-    the team penalty alone rewards a module for a risky step east that splits the robot.
-    With ``width_penalty`` every module is also charged for the growth of the robot's x extent
-    (``--width-penalty``). A world that ended this round (and was reset) gets neither term.
-    """
-
-    def __init__(
-        self,
-        venv,
-        progress_weight: float,
-        mover_split_penalty: float,
-        local: bool = True,
-        width_penalty: float = 0.0,
-    ) -> None:
-        super().__init__(venv)
-        self.progress_weight = float(progress_weight)
-        self.mover_split_penalty = float(mover_split_penalty) if local else 0.0
-        self.local = bool(local)
-        self.width_penalty = float(width_penalty)
-        self._x_before: np.ndarray | None = None
-        self._tried: np.ndarray | None = None
-
-    def reset(self) -> np.ndarray:
-        return self.venv.reset()
-
-    def step_async(self, actions: np.ndarray) -> None:
-        base = self.venv
-        acts = np.asarray(actions).reshape(-1).astype(np.int64)
-        legal = self.venv.action_masks()[np.arange(len(acts)), acts]  # the shield's masks when shielded
-        self._tried = (legal & (acts % 9 != 0)).reshape(base.num_worlds, base.modules)
-        self._x_before = base.lattice.world.pos[:, :, 0].copy()  # (B, N) before the round
-        base.step_async(actions)
-
-    def step_wait(self):
-        from ca_env.core import kernels as K
-
-        obs, rewards, dones, infos = self.venv.step_wait()
-        base = self.venv
-        n = base.modules
-        world = base.lattice.world
-        ended = dones.reshape(-1, n)[:, 0]
-        x_after = world.pos[:, :, 0]
-        step = (x_after - self._x_before).astype(np.float32)  # (B, N) cells east this round
-        step[ended] = 0.0
-        step = step - step.mean(axis=1, keepdims=True) if self.local else np.zeros_like(step)
-        if self.width_penalty:
-            width = lambda x: x.max(axis=1) - x.min(axis=1)  # noqa: E731
-            growth = (width(x_after) - width(self._x_before)).astype(np.float32)
-            growth[ended] = 0.0
-            step -= self.width_penalty * growth[:, None]
-        split = world.stats[:, K.S_COMPONENTS] > 1
-        for b in np.flatnonzero(ended):  # the metrics of the round that ended the episode
-            split[b] = infos[b * n]["metrics"]["components"] > 1
-        charge = self.mover_split_penalty * (self._tried & split[:, None])
-        return obs, rewards + (self.progress_weight * step - charge).reshape(-1), dones, infos
 
 
 def setup(cfg: TrainConfig) -> tuple[str, Path]:
@@ -388,7 +267,7 @@ def build_model(algo_cls, cfg: TrainConfig, env, tb_dir: str | None):
     """A fresh model (its 'stay' logit raised by ``stay_bias``), or the ``--resume`` checkpoint
     attached to ``env``."""
     if cfg.resume:
-        from ca_env.learned import read_checkpoint_config
+        from ca_env.policies.checkpoint import read_checkpoint_config
 
         meta = read_checkpoint_config(cfg.resume)
         if meta["env_kwargs"]["obs_range"] != cfg.obs_range:
@@ -470,11 +349,7 @@ def save_checkpoint(
         "command": " ".join(sys.argv),
         **(extra or {}),
     }
-    text = json.dumps(meta, indent=2, sort_keys=True)
-    with zipfile.ZipFile(path, "a") as archive:
-        archive.writestr(CONFIG_MEMBER, text)
-    path.with_suffix(".json").write_text(text + "\n", encoding="utf-8")
-    return path
+    return write_checkpoint_meta(path, meta)
 
 
 def update_checkpoint_meta(path: Path, **extra: Any) -> None:
@@ -489,15 +364,16 @@ def update_checkpoint_meta(path: Path, **extra: Any) -> None:
 def evaluate(
     policy, shape: str = "10x5", terrain: str = "flat", batch: int = 16, seed: int = 0, rounds: int = 1000
 ) -> dict:
-    """The benchmark's protocol: ``PolicyRunner(policy, shape, terrain, batch, seed).run(rounds)``."""
-    from ca_env.executor import PolicyRunner
+    """The benchmark's protocol (:func:`ca_env.bench.protocol.evaluate`) on seeds
+    ``seed .. seed + batch - 1`` of one task, summarised over the seeds."""
+    from ca_env.bench.protocol import evaluate as evaluate_cell
+    from ca_env.bench.suite import make_task
 
-    runner = PolicyRunner(policy, shape=shape, terrain=terrain, batch=batch, seed=seed)
+    task = make_task("train-eval", "ca_env/Locomotion-v0", shape, terrain, rounds, None, "closing evaluation")
     start = time.perf_counter()
-    runner.run(rounds)
+    cells = [evaluate_cell(policy, task, s).metrics for s in range(seed, seed + batch)]
     wall = time.perf_counter() - start
-    summaries = runner.summaries()
-    velocities = [s.velocity for s in summaries]
+    velocities = [m.velocity for m in cells]
     return {
         "shape": shape,
         "terrain": terrain,
@@ -507,8 +383,8 @@ def evaluate(
         "velocity_mean": float(np.mean(velocities)),
         "velocity_min": float(np.min(velocities)),
         "velocity_max": float(np.max(velocities)),
-        "split_worlds": int(sum(s.disconnected_round is not None for s in summaries)),
-        "deadlocked_worlds": int(sum(s.deadlock_round is not None for s in summaries)),
+        "split_worlds": int(sum(m.splits > 0 for m in cells)),
+        "deadlocked_worlds": int(sum(m.deadlock_round is not None for m in cells)),
         "wall_s": wall,
     }
 
@@ -517,7 +393,7 @@ def finish(
     model, cfg: TrainConfig, path: Path, algo: str, train_wall: float, extra: dict | None = None
 ) -> dict:
     """Save, tabulate (r=1), evaluate with PolicyRunner, print and record the numbers."""
-    from ca_env.learned import LearnedPolicy
+    from ca_env.policies.learned import LearnedPolicy
 
     agent_steps = int(model.num_timesteps)
     report: dict[str, Any] = {
@@ -529,7 +405,7 @@ def finish(
     save_checkpoint(model, cfg, path, algo, {"training": report})
     policy = LearnedPolicy.load(path)
     if cfg.obs_range == 1:
-        from ca_env.tabulate import LookupTablePolicy, legal_masks_of, neighbourhood_space
+        from ca_env.policies.table import LookupTablePolicy, legal_masks_of, neighbourhood_space
 
         table = LookupTablePolicy.from_policy(policy, name=path.stem)
         legal = legal_masks_of(neighbourhood_space())

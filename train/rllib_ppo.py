@@ -48,7 +48,7 @@ class Config:
     exp_name: str = "rllib_ppo"
     """name of the experiment (part of the run name)"""
     env_id: str = "ca_env/Locomotion-v0"
-    """registered env id (``ca_env.registration``); the fields below override its kwargs"""
+    """registered env id (``ca_env.envs.registration``); the fields below override its kwargs"""
     shape: str = "10x5"
     """robot start block WxH"""
     terrain: str = "flat"

@@ -19,7 +19,8 @@ from pathlib import Path
 
 
 def ship(src: Path, dst: Path, deterministic: bool = True) -> dict:
-    from ca_env.learned import CONFIG_MEMBER, LearnedPolicy, read_checkpoint_config
+    from ca_env.policies.checkpoint import CONFIG_MEMBER, read_checkpoint_config
+    from ca_env.policies.learned import LearnedPolicy
 
     meta = read_checkpoint_config(src)
     meta["deterministic"] = deterministic
@@ -39,7 +40,7 @@ def ship(src: Path, dst: Path, deterministic: bool = True) -> dict:
     dst.with_suffix(".json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     policy = LearnedPolicy.load(dst)
     if deterministic and policy.radius == 1:
-        from ca_env.tabulate import LookupTablePolicy
+        from ca_env.policies.table import LookupTablePolicy
 
         LookupTablePolicy.from_policy(policy, name=dst.stem).save_rules(
             dst.with_suffix(".rules"),

@@ -9,7 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-from ca_env.cli import CliError
+
+class CliError(ValueError):
+    """A bad ``ca-env bench`` command line: printed as one line, exit status 2."""
+
 
 DEFAULT_DB = "leaderboard/results.sqlite"
 DEFAULT_OUT = "leaderboard"
@@ -105,7 +108,7 @@ def _command_line(args: argparse.Namespace) -> str:
 def cmd_run(args: argparse.Namespace) -> int:
     import os
 
-    from ca_env.bench.evaluate import available_reference_policies
+    from ca_env.bench.protocol import available_reference_policies
     from ca_env.bench.ray_backend import RayUnavailableError
     from ca_env.bench.report import build_board, format_table, write_report
     from ca_env.bench.runner import run_suite
@@ -187,7 +190,7 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def _warn_stale(rows: list[dict]) -> None:
     """Say on stderr which policies changed since their rows were evaluated."""
-    from ca_env.bench.evaluate import policy_digest
+    from ca_env.bench.protocol import policy_digest
 
     current: dict[str, str | None] = {}
     stale: dict[str, int] = {}

@@ -418,8 +418,8 @@ def write_plots(board: Board, out: Path) -> None:
 
 def write_gifs(board: Board, out: Path, frames: int = 30, cell_px: int = 3) -> dict[str, str]:
     """One small GIF per task of its best policy on the task's first seed; task -> relative path."""
-    from ca_env.bench.evaluate import evaluate, resolve_policy
-    from ca_env.render import frame_ranges, render_rgb, save_gif
+    from ca_env.bench.protocol import evaluate, resolve_policy
+    from ca_env.core.render import frame_ranges, render_rgb, save_gif
 
     gif_dir = out / GIF_DIR
     gif_dir.mkdir(parents=True, exist_ok=True)

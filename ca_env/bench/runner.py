@@ -21,7 +21,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from ca_env.bench.evaluate import SCHEDULER, evaluate, policy_digest, resolve_policy, uses_fast_path
+from ca_env.bench.protocol import SCHEDULER, evaluate, policy_digest, resolve_policy, uses_fast_path
 from ca_env.bench.store import ResultStore
 from ca_env.bench.suite import Suite
 from ca_env.core.world import parse_shape

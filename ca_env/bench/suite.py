@@ -113,7 +113,7 @@ def caterpillar_speed(shape: str) -> float:
     return 1.0 / (3 * parse_shape(shape).height + 1)
 
 
-def _task(
+def make_task(
     name: str,
     env_id: str,
     shape: str,
@@ -123,6 +123,7 @@ def _task(
     description: str,
     seeds: tuple[int, ...] = (0, 1, 2),
 ) -> Task:
+    """A task on ``env_id`` with this robot, terrain and rounds (round-robin, v_ref 1/(3h+1))."""
     return Task(
         name=name,
         env_id=env_id,
@@ -136,15 +137,15 @@ def _task(
 
 def _suite_v0() -> Suite:
     tasks = [
-        _task("flat-3x2", ENV_LOCOMOTION, "3x2", "flat", 1000, None, "smallest robot the rules allow"),
-        _task("flat-6x3", ENV_LOCOMOTION, "6x3", "flat", 1000, None, "small robot"),
-        _task("flat-10x5", ENV_LOCOMOTION, "10x5", "flat", 1000, None, "the paper's robot"),
-        _task("flat-20x10", ENV_LOCOMOTION, "20x10", "flat", 1000, None, "large robot"),
+        make_task("flat-3x2", ENV_LOCOMOTION, "3x2", "flat", 1000, None, "smallest robot the rules allow"),
+        make_task("flat-6x3", ENV_LOCOMOTION, "6x3", "flat", 1000, None, "small robot"),
+        make_task("flat-10x5", ENV_LOCOMOTION, "10x5", "flat", 1000, None, "the paper's robot"),
+        make_task("flat-20x10", ENV_LOCOMOTION, "20x10", "flat", 1000, None, "large robot"),
     ]
     # bumps of height 1 .. h-1 for a 10x5 robot: two blocks 2 wide, 8 apart; passed at x = 24
     for h in range(1, 5):
         tasks.append(
-            _task(
+            make_task(
                 f"bumps-h{h}",
                 ENV_OBSTACLES,
                 "10x5",
@@ -156,7 +157,7 @@ def _suite_v0() -> Suite:
         )
     for h in (5, 10):
         tasks.append(
-            _task(
+            make_task(
                 f"wall-h{h}",
                 ENV_OBSTACLES,
                 "10x5",
@@ -167,7 +168,7 @@ def _suite_v0() -> Suite:
             )
         )
     tasks += [
-        _task(
+        make_task(
             "rough-h4",
             ENV_OBSTACLES,
             "10x5",
@@ -176,7 +177,7 @@ def _suite_v0() -> Suite:
             42,
             "30 columns of random height 0-4",
         ),
-        _task(
+        make_task(
             "mixed",
             ENV_OBSTACLES,
             "10x5",
@@ -185,8 +186,10 @@ def _suite_v0() -> Suite:
             41,
             "bump, pit, stairs and drop, spike (courses/mixed-v0.map)",
         ),
-        _task("layers-10x5x5", ENV_LAYERS, "10x5x5", "flat", 1000, None, "5 stacked layers (paper Fig. 4)"),
-        _task(
+        make_task(
+            "layers-10x5x5", ENV_LAYERS, "10x5x5", "flat", 1000, None, "5 stacked layers (paper Fig. 4)"
+        ),
+        make_task(
             "layers-10x5x5-bumps",
             ENV_LAYERS,
             "10x5x5",

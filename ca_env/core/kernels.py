@@ -516,30 +516,6 @@ def run_rule_rounds(
 
 
 @nb.njit(parallel=True, cache=True)
-def execute_actions(
-    cells, pos, state, x0, y0, rng, stats, log, actions, new_states, tmap, tx0, ty0, rx, ry, check_conn
-):
-    """One round of externally chosen actions for every world (the RL step).
-
-    Actions were chosen on the round's opening state; they run in a fresh random order
-    per world and a move that is no longer legal at its turn is skipped.
-    """
-    n_worlds = pos.shape[0]
-    n = pos.shape[1]
-    for b in nb.prange(n_worlds):
-        order = np.empty(n, dtype=np.int64)
-        wpos = np.empty((1, n, 3), dtype=np.int64)
-        stack = np.empty(n, dtype=np.int64)
-        for i in range(n):
-            order[i] = i
-        rng_permute(rng[b], order)
-        execute_in_order(
-            cells, pos, state, stats, x0, y0, b, order, actions[b], new_states[b], log, stats[b, S_ROUNDS] + 1
-        )
-        end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack)
-
-
-@nb.njit(parallel=True, cache=True)
 def legal_masks(cells, pos, x0, y0, out):
     """``out[b, i]`` = 9-bit legal-move mask of every module."""
     for b in nb.prange(pos.shape[0]):

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from ca_env.core import kernels as K
+from ca_env.core.rules import HasRuleTables, RuleTables, as_tables
+from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape, WorldBatch
-from ca_env.rulelang import RuleSet, load_rules
-from ca_env.terrain import Terrain
 
 SCHEDULERS = {
     "round-robin": K.SCHED_ROUND_ROBIN,
@@ -46,8 +45,12 @@ class RunSummary:
 class Simulator:
     """A rule set driving B independent worlds (the batch axis RL needs from the start).
 
+    ``rules`` is compiled data (:class:`~ca_env.core.rules.RuleTables`, or a parsed
+    :class:`ca_env.rulelang.RuleSet`, which carries them); the core never reads rule files.
+
     Example:
-        >>> sim = Simulator("five", shape="10x5", seed=0)
+        >>> from ca_env.rulelang import load_rules
+        >>> sim = Simulator(load_rules("five"), shape="10x5", seed=0)
         >>> sim.run(100)
         >>> sim.summary().disconnected_round is None
         True
@@ -55,7 +58,7 @@ class Simulator:
 
     def __init__(
         self,
-        rules: RuleSet | str | Path,
+        rules: RuleTables | HasRuleTables,
         shape: str | Shape = "10x5",
         terrain: str | Terrain = "flat",
         batch: int = 1,
@@ -64,7 +67,9 @@ class Simulator:
         check_connectivity: bool = True,
         log_capacity: int = 0,
     ) -> None:
-        self.rules = rules if isinstance(rules, RuleSet) else load_rules(rules)
+        #: what the caller passed (a RuleSet keeps its rules as written for reference code)
+        self.rules = rules
+        self.tables = tables = as_tables(rules)
         if scheduler not in SCHEDULERS:
             raise ValueError(f"unknown scheduler {scheduler!r} (one of {', '.join(SCHEDULERS)})")
         self.scheduler = scheduler
@@ -74,10 +79,10 @@ class Simulator:
             terrain,
             batch=batch,
             seed=seed,
-            radius=(max(2, self.rules.radius_x), max(2, self.rules.radius_y)),
-            initial_state=self.rules.initial_state,
+            radius=(max(2, tables.radius_x), max(2, tables.radius_y)),
+            initial_state=tables.initial_state,
         )
-        self.rule_counts = np.zeros((batch, len(self.rules.rules)), dtype=np.int64)
+        self.rule_counts = np.zeros((batch, len(tables.rule_names)), dtype=np.int64)
         #: (B, capacity, 4) int64 move log: (round, step in round, module, rule) per fired rule
         self.log = np.zeros((batch, log_capacity, 4), dtype=np.int64)
 
@@ -90,7 +95,7 @@ class Simulator:
         if rounds < 0:
             raise ValueError(f"rounds must be >= 0, got {rounds}")
         target = self.rounds + rounds
-        w, r = self.world, self.rules
+        w, r = self.world, self.tables
         while True:
             K.run_rule_rounds(
                 w.cells,
@@ -122,7 +127,7 @@ class Simulator:
         return self.log[b, : min(self.world.stats[b, K.S_LOGGED], self.log.shape[1])]
 
     def summary(self, b: int = 0) -> RunSummary:
-        return summarize(self.world, b, self.rules.rule_names, self.rule_counts)
+        return summarize(self.world, b, self.tables.rule_names, self.rule_counts)
 
     def summaries(self) -> list[RunSummary]:
         return [self.summary(b) for b in range(self.world.batch)]

@@ -15,7 +15,7 @@ import numpy as np
 from ca_env.core import kernels as K
 from ca_env.core.geometry import MAX_STATES, MODULE
 from ca_env.core.rng import seed_states
-from ca_env.terrain import Terrain, parse_terrain
+from ca_env.core.terrain import Terrain, parse_terrain
 
 MAX_MODULES = 1_000_000
 
@@ -192,7 +192,7 @@ class WorldBatch:
 
     def occupancy(self, b: int = 0) -> set[tuple[int, int, int]]:
         """World b's occupied cells (for tests and debugging; not for hot paths)."""
-        return {tuple(int(v) for v in p) for p in self.pos[b]}
+        return {(int(p[0]), int(p[1]), int(p[2])) for p in self.pos[b]}
 
     def copy(self) -> WorldBatch:
         return WorldBatch(

@@ -9,8 +9,9 @@ from pettingzoo import AECEnv
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import NUM_ACTIONS
-from ca_env.envs.observe import observe_module
-from ca_env.envs.parallel import InvalidActionError, LatticeAgents, _show
+from ca_env.core.local import neighbourhoods, safe_move_masks
+from ca_env.core.observe import observe_module
+from ca_env.envs.parallel import InvalidActionError, LatticeAgents, show_value
 from ca_env.envs.rendering import RENDER_MODES
 
 
@@ -80,16 +81,18 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         """Arguments as :class:`LatticeAgents` (listed under ## Arguments)."""
         AECEnv.__init__(self)
         LatticeAgents.__init__(self, *args, **kwargs)
+        if self.config.schedule == "spaced":
+            raise ValueError(
+                "schedule='spaced' restricts whole rounds; the AEC view plays turns (use the ParallelEnv)"
+            )
         n = self.lattice.world.modules
         self._wpos = np.empty((1, n, 3), dtype=np.int64)
         self._stack = np.empty(n, dtype=np.int64)
-        self.rewards, self._cumulative_rewards, self.terminations, self.truncations, self.infos = (
-            {},
-            {},
-            {},
-            {},
-            {},
-        )
+        self.rewards: dict[str, float] = {}
+        self._cumulative_rewards: dict[str, float] = {}
+        self.terminations: dict[str, bool] = {}
+        self.truncations: dict[str, bool] = {}
+        self.infos: dict[str, dict[str, Any]] = {}
         self.agent_selection = self.possible_agents[0]
 
     # ----------------------------------------------------------------- API
@@ -110,7 +113,9 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         w = self.lattice.world
         self._order = K.draw_permutation(w.rng[0], w.modules)  # the simulator's round-robin draw
         self._turn = 0
-        self._sum_x = int(w.stats[0, K.S_SUM_X])
+        self._sum_x = w.stats[:1, K.S_SUM_X].copy()
+        self._x_before = w.pos[:, :, 0].copy()
+        self._tried = np.zeros((1, w.modules), dtype=bool)
         self.agent_selection = self.possible_agents[int(self._order[0])]
 
     def observe(self, agent: str) -> dict[str, np.ndarray]:
@@ -127,10 +132,15 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         w, cfg = self.lattice.world, self.config
         obs = np.empty(cfg.obs_shape, dtype=np.int8)
         mask = np.empty(cfg.num_actions, dtype=np.int8)
-        legal = observe_module(
-            w.cells, w.pos, w.x0, w.y0, 0, i, cfg.obs_range, self.lattice.nbits, cfg.num_states, obs, mask
+        legal = int(
+            observe_module(
+                w.cells, w.pos, w.x0, w.y0, 0, i, cfg.obs_range, self.lattice.nbits, cfg.num_states, obs, mask
+            )
         )
-        return obs, mask, int(legal)
+        if cfg.shield == "local":
+            legal &= int(safe_move_masks(neighbourhoods(w, np.zeros(1, np.int64), np.array([i]), 1))[0])
+            mask[:] = np.tile((legal >> np.arange(NUM_ACTIONS)) & 1, cfg.num_states)
+        return obs, mask, legal
 
     def step(self, action: Any) -> None:
         agent = self.agent_selection
@@ -140,12 +150,12 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         n_actions = self.config.num_actions
         if np.ndim(action) != 0 or np.asarray(action).dtype.kind not in "iu":
             raise InvalidActionError(
-                f"action {_show(action)} for agent {agent!r} is not an integer in 0..{n_actions - 1}"
+                f"action {show_value(action)} for agent {agent!r} is not an integer in 0..{n_actions - 1}"
             )
         a = int(action)
         if not 0 <= a < n_actions:
             raise InvalidActionError(
-                f"action {_show(action)} for agent {agent!r} is outside Discrete({n_actions})"
+                f"action {show_value(action)} for agent {agent!r} is outside Discrete({n_actions})"
             )
         w = self.lattice.world
         i = self._index[agent]
@@ -154,7 +164,8 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         s = a // NUM_ACTIONS if self.config.num_states > 1 else -1
         if s == int(w.state[0, i]):
             s = -1
-        legal = K.legal_mask(w.cells, 0, w.pos[0, i, 2], w.pos[0, i, 0] - w.x0[0], w.pos[0, i, 1] - w.y0)
+        _, _, legal = self._observe(i)
+        self._tried[0, i] = d != 0 and bool((legal >> d) & 1)
         if not (legal >> d) & 1:
             self._round_illegal += 1
             d = 0
@@ -176,18 +187,18 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
             w.radius_x, w.radius_y, cfg.check_connectivity, self._wpos, self._stack,
         )  # fmt: skip
         w.handle_growth()
-        components = int(w.stats[0, K.S_COMPONENTS])
-        reward = cfg.progress_weight * (int(w.stats[0, K.S_SUM_X]) - self._sum_x) / w.modules
-        if cfg.split_penalty:
-            reward -= cfg.split_penalty * (components - 1)
+        shaped = cfg.reward == "local" or cfg.width_penalty
+        rewards, terms = lat.outcome(
+            self._sum_x, self._x_before if shaped else None, self._tried, np.ones(1, dtype=bool)
+        )
         lat.last_illegal[0] = self._round_illegal
         lat.illegal[0] += self._round_illegal
         self._round_illegal = 0
-        terminated = cfg.terminate_on_split and components > 1
+        terminated = bool(terms[0])
         truncated = int(w.stats[0, K.S_ROUNDS]) >= self.max_cycles and not terminated
         info = lat.metrics(0)
         for a in self.agents:
-            self.rewards[a] = reward
+            self.rewards[a] = float(rewards[0, self._index[a]])
             self.terminations[a] = terminated
             self.truncations[a] = truncated
             self.infos[a] = info

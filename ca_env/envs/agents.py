@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ca_env.core.geometry import NUM_ACTIONS
-from ca_env.envs.observe import categories_from_observation, legal_bits_from_mask
+from ca_env.core.observe import categories_from_observation, legal_bits_from_mask
 from ca_env.policies import Policy
 
 

@@ -1,74 +1,42 @@
-"""The RL step over the batched core: B worlds, every module choosing a move each round.
+"""The one RL step over the batched core: B worlds, every module an agent.
 
-Every env view (the PettingZoo ParallelEnv, the AEC view, the SB3 VecEnv) is a thin adapter
-over :class:`LatticeBatch`, so they share observations, rewards and episode ends exactly.
+Every env view (the PettingZoo ParallelEnv, the AEC view, the SB3 VecEnv, RLlib) is a thin
+adapter over :class:`LatticeBatch`, so observations, masks, rewards and episode ends are computed
+here once. The env's semantics (``schedule``), the move shield and the reward shaping are options
+of :class:`~ca_env.envs.config.EnvConfig`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numba as nb
 import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import NUM_ACTIONS
-from ca_env.core.rng import rng_permute
+from ca_env.core.local import neighbourhoods, safe_move_masks
+from ca_env.core.observe import observe_all, observe_all_serial, state_bits
+from ca_env.core.step import (
+    NO_LOG,
+    begin_round,
+    round_and_observe,
+    round_and_observe_serial,
+    select_turns,
+    turns_step,
+)
+from ca_env.core.terrain import Terrain, parse_terrain
 from ca_env.core.world import Shape, WorldBatch, initial_positions, parse_shape
-from ca_env.envs.observe import _observe_one, num_channels, observe_all, observe_all_serial, state_bits
-from ca_env.terrain import Terrain, parse_terrain
+from ca_env.envs.config import EnvConfig
 
-#: schedulers the env views support (the order in which a round's chosen actions run)
-ENV_SCHEDULERS = ("round-robin",)
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Everything that defines an env variant (the kwargs of ``ca_env.make``)."""
-
-    shape: str = "10x5"  # robot start block WxH or WxHxD (D stacked layers)
-    terrain: str = "flat"  # terrain spec (ca_env.terrain), e.g. "step:x=20,h=3"
-    scheduler: str = "round-robin"  # execution order of a round: fresh random permutation per world
-    obs_range: int = 2  # Chebyshev range r of the observed Moore neighbourhood (2r+1 square)
-    num_states: int = 1  # module states; >1 makes the action (move, new state): Discrete(9 * S)
-    progress_weight: float = 1.0  # reward per cell of eastward centroid displacement
-    split_penalty: float = 1.0  # reward -= split_penalty * (components - 1) after every round
-    terminate_on_split: bool = False  # end the episode as soon as the robot is in several pieces
-    check_connectivity: bool = True  # count components every round (needed by the two above)
-
-    def validated(self) -> EnvConfig:
-        parse_shape(self.shape)
-        if not isinstance(self.terrain, Terrain):
-            parse_terrain(self.terrain)
-        if self.scheduler not in ENV_SCHEDULERS:
-            raise ValueError(
-                f"scheduler {self.scheduler!r} is not supported by the envs (one of {ENV_SCHEDULERS})"
-            )
-        if not isinstance(self.obs_range, int | np.integer) or not 1 <= self.obs_range <= 8:
-            raise ValueError(f"obs_range must be an int in 1..8, got {self.obs_range!r}")
-        if not 1 <= self.num_states <= 4:
-            raise ValueError(f"num_states must be in 1..4, got {self.num_states!r}")
-        if self.terminate_on_split and not self.check_connectivity:
-            raise ValueError("terminate_on_split needs check_connectivity=True")
-        return self
-
-    @property
-    def num_actions(self) -> int:
-        return NUM_ACTIONS * self.num_states
-
-    @property
-    def obs_shape(self) -> tuple[int, int, int]:
-        side = 2 * self.obs_range + 1
-        return (num_channels(self.num_states), side, side)
+_ALL_MOVES = (1 << NUM_ACTIONS) - 1
 
 
 class LatticeBatch:
     """B worlds of one config, stepped together by arrays of actions.
 
-    ``step(actions, legal)`` takes (B, N) int64 action indices chosen on the round's opening
-    observations. An action that was masked out (illegal at the opening) is replaced by
-    "stay" and counted in ``illegal``; a legal move that has become illegal by its turn in the
-    random execution order is skipped by the kernel and counted in ``stats[:, S_SKIPPED]``.
+    ``step(actions, legal)`` takes (B, N) int64 action indices chosen on the last observations.
+    An action that was masked out is replaced by "stay" and counted in ``illegal``; a legal move
+    that has become illegal by its turn is skipped by the kernel and counted in
+    ``stats[:, S_SKIPPED]``. Under ``schedule="turns"`` only the modules of the step's batch of
+    turns (``active``) may move; the others' masks allow only "stay".
     """
 
     def __init__(self, config: EnvConfig, batch: int = 1, seed: int = 0, parallel: bool = False) -> None:
@@ -82,6 +50,8 @@ class LatticeBatch:
         self.batch = int(batch)
         self.nbits = state_bits(config.num_states)
         self.margin = max(2, config.obs_range)
+        #: Chebyshev distance beyond which a move cannot change what another module observes
+        self.reach = max(1, config.obs_range) + 1
         self._start = initial_positions(self.shape)
         self.reset(seed)
 
@@ -91,9 +61,26 @@ class LatticeBatch:
         self.world = WorldBatch.create(
             self.shape, self.terrain, batch=self.batch, seed=seed, radius=(self.margin, self.margin)
         )
-        self.illegal = np.zeros(self.batch, dtype=np.int64)  # masked-out actions this episode
-        self.last_illegal = np.zeros(self.batch, dtype=np.int64)
-        self.last_skipped = np.zeros(self.batch, dtype=np.int64)
+        b, n = self.batch, self.shape.modules
+        self.illegal = np.zeros(b, dtype=np.int64)  # masked-out actions this episode
+        self.last_illegal = np.zeros(b, dtype=np.int64)
+        self.last_skipped = np.zeros(b, dtype=np.int64)
+        self.round_ended = np.ones(b, dtype=bool)
+        self.steps = np.zeros(b, dtype=np.int64)  # steps this episode (= rounds unless schedule="turns")
+        self._spacing = np.random.default_rng(seed)  # schedule="spaced": the class of each round
+        self.turn_order = np.zeros((b, n), dtype=np.int64)
+        self.next_turn = np.zeros(b, dtype=np.int64)
+        self.active = np.ones((b, n), dtype=bool)
+        self.active_count = np.full(b, n, dtype=np.int64)
+        if self.config.schedule == "turns":
+            for w in range(b):  # per finished world, not per module
+                self._begin_turns(w)
+
+    def _begin_turns(self, b: int) -> None:
+        w = self.world
+        self.next_turn[b] = 0
+        begin_round(w.rng, b, self.turn_order)
+        select_turns(w.pos, b, self.turn_order, self.next_turn, self.reach, self.active, self.active_count)
 
     def reset_worlds(self, which: np.ndarray) -> None:
         """Restart the worlds flagged in ``which`` (B,) bool; their random streams continue."""
@@ -111,8 +98,11 @@ class LatticeBatch:
             w.stats[b, K.S_LARGEST] = self.shape.modules
             K.fill_window(w.cells, w.pos, w.state, w.x0, w.y0, b, w.tmap, w.terrain.x_min, w.terrain.y_min)
             self.illegal[b] = 0
+            self.steps[b] = 0
             self.last_illegal[b] = 0
             self.last_skipped[b] = 0
+            if self.config.schedule == "turns":
+                self._begin_turns(int(b))
 
     # ----------------------------------------------------------------- observation
     def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -125,41 +115,114 @@ class LatticeBatch:
         (observe_all if self.parallel else observe_all_serial)(
             w.cells, w.pos, w.x0, w.y0, cfg.obs_range, self.nbits, cfg.num_states, obs, mask, legal
         )
+        self._restrict(mask, legal)
         return obs, mask, legal
+
+    def allowed_moves(self) -> np.ndarray | None:
+        """(B, N) 9-bit masks the schedule and the shield allow now (None: no restriction)."""
+        cfg, w = self.config, self.world
+        if cfg.shield == "none" and cfg.schedule == "round":
+            return None
+        allowed = np.full((w.batch, w.modules), _ALL_MOVES, dtype=np.int64)
+        if cfg.shield == "local":
+            b_idx = np.repeat(np.arange(w.batch), w.modules)
+            i_idx = np.tile(np.arange(w.modules), w.batch)
+            allowed &= safe_move_masks(neighbourhoods(w, b_idx, i_idx, 1)).reshape(w.batch, w.modules)
+        if cfg.schedule == "spaced":
+            cls = self._spacing.integers(0, 3, size=(w.batch, 1, 2))  # one class per world and round
+            may_move = ((w.pos[:, :, :2] % 3) == cls).all(axis=2)
+            allowed[~may_move] = 1
+        elif cfg.schedule == "turns":
+            allowed[~self.active] = 1
+        return allowed
+
+    def _restrict(self, mask: np.ndarray, legal: np.ndarray) -> None:
+        """Narrow the legal bits and the action masks (in place) to :meth:`allowed_moves`."""
+        allowed = self.allowed_moves()
+        if allowed is None:
+            return
+        legal &= allowed
+        bits = ((legal[:, :, None] >> np.arange(NUM_ACTIONS)) & 1).astype(np.int8)
+        mask[:] = np.tile(bits, (1, 1, self.config.num_states))
 
     # ----------------------------------------------------------------- dynamics
     def step(
         self, actions: np.ndarray, legal: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """One round for every world, then the new observations, in one compiled call.
+        """One step for every world, then the new observations.
 
         ``actions`` (B, N) int64 already range-checked, ``legal`` the (B, N) bit masks they
         were chosen on. Returns (obs, masks, legal bits) as :meth:`observe` does, and rewards
-        (B,) float64, terminated (B,) bool, components (B,) int64.
+        (B, N) float64 (per module), terminated (B,) bool, components (B,) int64.
         """
         w, cfg = self.world, self.config
         b, n = w.batch, w.modules
-        obs = np.empty((b, n, *cfg.obs_shape), dtype=np.int8)
-        mask = np.empty((b, n, cfg.num_actions), dtype=np.int8)
-        new_legal = np.empty((b, n), dtype=np.int64)
+        actions = np.ascontiguousarray(actions, dtype=np.int64)
+        shaping = cfg.reward == "local" or cfg.width_penalty
+        x_before = w.pos[:, :, 0].copy() if shaping else None
         self.last_illegal = np.empty(b, dtype=np.int64)
         before = np.empty((b, 2), dtype=np.int64)
-        (round_and_observe if self.parallel else round_and_observe_serial)(
-            w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, _NO_LOG,
-            np.ascontiguousarray(actions, dtype=np.int64), legal, cfg.num_states,
-            w.tmap, w.terrain.x_min, w.terrain.y_min, w.radius_x, w.radius_y, cfg.check_connectivity,
-            cfg.obs_range, self.nbits, obs, mask, new_legal, self.last_illegal, before,
-        )  # fmt: skip
-        if w.handle_growth():  # a window was reallocated: observe again (rare)
+        if cfg.schedule == "turns":
+            turns_step(
+                w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, NO_LOG, actions, legal, cfg.num_states,
+                w.tmap, w.terrain.x_min, w.terrain.y_min, w.radius_x, w.radius_y, cfg.check_connectivity,
+                self.turn_order, self.next_turn, self.active, self.active_count, self.reach,
+                self.last_illegal, before, self.round_ended,
+            )  # fmt: skip
+            w.handle_growth()
             obs, mask, new_legal = self.observe()
+        else:
+            obs = np.empty((b, n, *cfg.obs_shape), dtype=np.int8)
+            mask = np.empty((b, n, cfg.num_actions), dtype=np.int8)
+            new_legal = np.empty((b, n), dtype=np.int64)
+            (round_and_observe if self.parallel else round_and_observe_serial)(
+                w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, NO_LOG,
+                actions, legal, cfg.num_states,
+                w.tmap, w.terrain.x_min, w.terrain.y_min, w.radius_x, w.radius_y, cfg.check_connectivity,
+                cfg.obs_range, self.nbits, obs, mask, new_legal, self.last_illegal, before,
+            )  # fmt: skip
+            if w.handle_growth():  # a window was reallocated: observe again (rare)
+                obs, mask, new_legal = self.observe()
+            else:
+                self._restrict(mask, new_legal)
         self.illegal += self.last_illegal
+        self.steps += 1
         self.last_skipped = w.stats[:, K.S_SKIPPED] - before[:, 1]
-        components = w.stats[:, K.S_COMPONENTS].copy()
-        rewards = cfg.progress_weight * (w.stats[:, K.S_SUM_X] - before[:, 0]) / n
+        tried = (((legal >> (actions % NUM_ACTIONS)) & 1) == 1) & (actions % NUM_ACTIONS != 0)
+        ended = self.round_ended if cfg.schedule == "turns" else np.ones(b, dtype=bool)
+        rewards, terminated = self.outcome(before[:, 0], x_before, tried, ended)
+        return obs, mask, new_legal, rewards, terminated, w.stats[:, K.S_COMPONENTS].copy()
+
+    def outcome(
+        self, sum_x_before: np.ndarray, x_before: np.ndarray | None, tried: np.ndarray, ended: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-module rewards (B, N) and terminations (B,) of the step that just ran: the one
+        place where the MDP's reward and episode end are defined (every view calls it).
+
+        ``sum_x_before`` (B,) and ``x_before`` (B, N, or None without shaping) are the module x
+        before the step, ``tried`` (B, N) the modules that attempted a move, ``ended`` (B,) the
+        worlds whose round ended in this step (splits are counted at round ends)."""
+        w, cfg = self.world, self.config
+        n = w.modules
+        components = w.stats[:, K.S_COMPONENTS]
+        split = ended & (components > 1)
+        team = cfg.progress_weight * (w.stats[:, K.S_SUM_X] - sum_x_before) / n
         if cfg.split_penalty:
-            rewards = rewards - cfg.split_penalty * (components - 1)
-        terminated = (components > 1) if cfg.terminate_on_split else np.zeros(b, dtype=bool)
-        return obs, mask, new_legal, rewards, terminated, components
+            team = team - cfg.split_penalty * (components - 1) * ended
+        rewards = np.repeat(team[:, None], n, axis=1).astype(np.float64)
+        if x_before is not None:
+            x_after = w.pos[:, :, 0]
+            if cfg.reward == "local":
+                step = (x_after - x_before).astype(np.float64)
+                rewards += cfg.progress_weight * (step - step.mean(axis=1, keepdims=True))
+                rewards -= cfg.mover_split_penalty * (tried & split[:, None])
+            if cfg.width_penalty:
+                growth = (x_after.max(axis=1) - x_after.min(axis=1)) - (
+                    x_before.max(axis=1) - x_before.min(axis=1)
+                )
+                rewards -= (cfg.progress_weight * cfg.width_penalty * growth)[:, None]
+        terminated = split if cfg.terminate_on_split else np.zeros(w.batch, dtype=bool)
+        return rewards, terminated
 
     # ----------------------------------------------------------------- metrics
     def rounds(self) -> np.ndarray:
@@ -197,75 +260,3 @@ class LatticeBatch:
         rows = min(height, w.cells.shape[2])
         out[:, :rows, inside] = w.cells[b, :, :rows][:, :, gx[inside]] & 0x7F
         return out
-
-
-_NO_LOG = np.zeros((1, 0, 4), dtype=np.int64)
-
-
-@nb.njit(inline="always")
-def _round_of_world(
-    b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
-    tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
-):  # fmt: skip
-    """World b's round: decode and mask its actions, execute them in a fresh random order
-    (the draws and moves of ``kernels.execute_actions``), book-keep, observe."""
-    n = pos.shape[1]
-    order = np.empty(n, dtype=np.int64)
-    directions = np.empty(n, dtype=np.int64)
-    new_states = np.empty(n, dtype=np.int64)
-    wpos = np.empty((1, n, 3), dtype=np.int64)
-    stack = np.empty(n, dtype=np.int64)
-    masked_out = 0
-    for i in range(n):
-        a = actions[b, i]
-        d = a % NUM_ACTIONS
-        s = -1
-        if num_states > 1:
-            s = a // NUM_ACTIONS
-            if s == state[b, i]:
-                s = -1
-        if (legal[b, i] >> d) & 1 == 0:
-            d = 0
-            masked_out += 1
-        directions[i] = d
-        new_states[i] = s
-        order[i] = i
-    illegal[b] = masked_out
-    before[b, 0] = stats[b, K.S_SUM_X]
-    before[b, 1] = stats[b, K.S_SKIPPED]
-    rng_permute(rng[b], order)
-    K.execute_in_order(
-        cells, pos, state, stats, x0, y0, b, order, directions, new_states, log, stats[b, K.S_ROUNDS] + 1
-    )
-    K.end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack)
-    if stats[b, K.S_STATUS] == K.STATUS_OK:
-        for i in range(n):
-            new_legal[b, i] = _observe_one(
-                cells, pos, x0, y0, b, i, radius, nbits, obs[b, i], mask[b, i], num_states
-            )
-
-
-@nb.njit(parallel=True, cache=True)
-def round_and_observe(
-    cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
-    tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
-):  # fmt: skip
-    """The RL step of every world on numba's thread team (one fork/join per step)."""
-    for b in nb.prange(pos.shape[0]):
-        _round_of_world(
-            b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
-            tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
-        )  # fmt: skip
-
-
-@nb.njit(cache=True)
-def round_and_observe_serial(
-    cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
-    tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
-):  # fmt: skip
-    """:func:`round_and_observe` on the calling thread (one world: no thread team to start)."""
-    for b in range(pos.shape[0]):
-        _round_of_world(
-            b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
-            tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
-        )  # fmt: skip

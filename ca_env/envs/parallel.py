@@ -9,8 +9,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from ca_env.core.geometry import MODULE
-from ca_env.envs.batched import EnvConfig, LatticeBatch
-from ca_env.envs.observe import categories_from_observation
+from ca_env.core.observe import categories_from_observation
+from ca_env.envs.batched import LatticeBatch
+from ca_env.envs.config import EnvConfig
 from ca_env.envs.rendering import RENDER_MODES, WorldPainter, check_render_mode
 
 
@@ -36,7 +37,7 @@ class SeedStream:
         return int(self._rng.integers(0, 2**62))
 
 
-def _show(value: Any) -> str:
+def show_value(value: Any) -> str:
     """repr of a user value, numpy scalars shown as plain numbers."""
     return repr(value.item() if isinstance(value, np.generic) else value)
 
@@ -64,14 +65,14 @@ def validate_actions(actions: Any, agents: list[str], index: dict[str, int], num
         for a, v in zip(agents, values, strict=True):
             if np.ndim(v) != 0 or np.asarray(v).dtype.kind not in "iu":
                 raise InvalidActionError(
-                    f"action {_show(v)} for agent {a!r} is not an integer in 0..{num_actions - 1}"
+                    f"action {show_value(v)} for agent {a!r} is not an integer in 0..{num_actions - 1}"
                 )
     arr = arr.astype(np.int64, copy=False)
     bad = (arr < 0) | (arr >= num_actions)
     if bad.any():
         k = int(np.argmax(bad))
         raise InvalidActionError(
-            f"action {_show(values[k])} for agent {agents[k]!r} is outside Discrete({num_actions})"
+            f"action {show_value(values[k])} for agent {agents[k]!r} is outside Discrete({num_actions})"
         )
     return arr
 
@@ -96,6 +97,11 @@ class LatticeAgents:
         check_connectivity: bool = True,
         max_cycles: int = 500,
         render_mode: str | None = None,
+        schedule: str = "round",
+        shield: str = "none",
+        reward: str = "team",
+        mover_split_penalty: float = 0.0,
+        width_penalty: float = 0.0,
     ) -> None:
         self.config = EnvConfig(
             shape=shape,
@@ -107,6 +113,11 @@ class LatticeAgents:
             split_penalty=split_penalty,
             terminate_on_split=terminate_on_split,
             check_connectivity=check_connectivity,
+            schedule=schedule,
+            shield=shield,
+            reward=reward,
+            mover_split_penalty=mover_split_penalty,
+            width_penalty=width_penalty,
         ).validated()
         if int(max_cycles) < 1:
             raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")
@@ -127,7 +138,9 @@ class LatticeAgents:
             )
             for a in self.possible_agents
         }
-        self.action_spaces = {a: spaces.Discrete(self.config.num_actions) for a in self.possible_agents}
+        self.action_spaces: dict[str, spaces.Discrete] = {
+            a: spaces.Discrete(self.config.num_actions) for a in self.possible_agents
+        }
         _, depth, height, width = self.lattice.world.cells.shape
         self._state_hw = (height, width)
         self.state_space = spaces.Box(0, MODULE + num_states - 1, (depth, height, width), dtype=np.uint8)
@@ -171,13 +184,20 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
     corner (the sliding-cube model of Butler, Kotay, Rus and Tomita). The team is rewarded for
     moving the robot east and penalised for breaking it apart.
 
-    **One `step` is one round of the scheduler.** All actions are chosen on the round's
-    opening observations, then executed one module at a time in a fresh random order per round;
-    a move that is no longer legal when its turn comes (another module took the cell or the
-    pivot moved away) is skipped and counted in ``infos["skipped_moves"]``. This differs from
-    the paper, where each module looks again at its own turn: for those exact semantics use
-    :class:`ca_env.envs.aec.RoundRobinAECEnv` (or :class:`ca_env.executor.PolicyRunner`).
-    A rule set run through this env behaves like ``Simulator(rules, scheduler="sync")``.
+    **What a step is depends on ``schedule``.** ``"round"`` (default): one step is one round;
+    all actions are chosen on the round's opening observations, then executed one module at a
+    time in a fresh random order; a move that is no longer legal when its turn comes (another
+    module took the cell or the pivot moved away) is skipped and counted in
+    ``infos["skipped_moves"]``. A rule set run this way behaves like
+    ``Simulator(rules, scheduler="sync")``. ``"turns"``: the paper's random round-robin, where
+    each module looks again at its own turn; one step is the next batch of turns of the round
+    that are far enough apart (more than ``obs_range + 1`` cells) to share one observation, the
+    other modules may only stay (their masks say so), and a round takes several steps. A rule
+    set run this way reproduces the compiled ``Simulator`` move by move. ``"spaced"``: as
+    ``"round"``, but in each round only the modules whose ``(x mod 3, y mod 3)`` equals a class
+    drawn per world may move, so no mover sees another's change (each round is one valid
+    sequential schedule). ``shield="local"`` also masks every move that could split the robot as
+    far as its 3x3 window can tell (:func:`ca_env.core.local.local_safety_table`).
 
     ## Action Space
 
@@ -195,34 +215,44 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
     5- and 8-rule sets read range 2; r=1 is the 3x3 Moore neighbourhood), row ``dy + r`` and column
     ``dx + r``, one-hot channels free / module / obstacle plus one channel per bit of a
     neighbour's state (none when ``num_states=1``). ``action_mask`` marks the legal actions
-    (stay always). ``ca_env.envs.observe.categories_from_observation`` turns an observation back
+    (stay always). ``ca_env.core.observe.categories_from_observation`` turns an observation back
     into the cell categories a :class:`ca_env.policies.Policy` reads. ``state()`` is a fixed-size
     crop of cell categories (EMPTY 0, OBSTACLE 1, MODULE + s) centred on the robot, shape
     ``state_space.shape == (layers, rows, columns)``.
 
     ## Rewards
 
-    One shared team reward per round, the same for every agent:
+    With ``reward="team"`` (default) one shared team reward per step, the same for every agent:
     ``progress_weight * (centroid x after - centroid x before) - split_penalty * (components - 1)``,
-    where components are the face-connected pieces counted after the round.
+    where components are the face-connected pieces counted after the round (the penalty is
+    charged on the step that ends a round). ``reward="local"`` adds per module
+    ``progress_weight * (its own eastward step - the team's mean step)`` (zero-sum over the team)
+    and charges ``mover_split_penalty`` to each module that tried a move in a round that ended in
+    a split. ``width_penalty`` charges every module ``progress_weight * width_penalty`` per cell
+    of growth of the robot's x extent (centroid progress alone pays for stretching into a line).
 
     ## Episode End
 
-    Truncation after ``max_cycles`` rounds (all agents at once). With
+    Truncation after ``max_cycles`` steps (all agents at once; a step is a round unless
+    ``schedule="turns"``, PettingZoo's convention). With
     ``terminate_on_split=True`` the episode terminates as soon as the robot is in several pieces.
     ``infos[agent]`` (one shared dict) carries round, displacement, velocity, components,
     largest_component, moves, illegal_actions and skipped_moves of the round, and their totals.
 
     ## Arguments
 
-    ``shape`` ("10x5"), ``terrain`` ("flat"; e.g. "step:x=20,h=3", see ``ca_env.terrain``),
+    ``shape`` ("10x5"), ``terrain`` ("flat"; e.g. "step:x=20,h=3", see ``ca_env.core.terrain``),
     ``scheduler`` ("round-robin"), ``obs_range`` (2), ``num_states`` (1), ``progress_weight`` (1.0),
     ``split_penalty`` (1.0), ``terminate_on_split`` (False), ``check_connectivity`` (True),
-    ``max_cycles`` (500), ``render_mode`` (None, "human", "rgb_array" or "ansi").
+    ``max_cycles`` (500, steps), ``render_mode`` (None, "human", "rgb_array" or "ansi"),
+    ``schedule`` ("round", "turns" or "spaced"), ``shield`` ("none" or "local"), ``reward``
+    ("team" or "local"), ``mover_split_penalty`` (0.0), ``width_penalty`` (0.0).
 
     ## Version History
 
-    * v0: initial version.
+    * v1: ``schedule="turns"`` by default (the paper's semantics, the benchmark's protocol).
+    * v0: initial version; ``schedule``, ``shield`` and the reward shaping became options (their
+      defaults are v0's behaviour).
 
     ## Example
 
@@ -268,13 +298,13 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
             acts[None, :], self._legal
         )
         term = bool(terminated[0])
-        trunc = bool(self.lattice.rounds()[0] >= self.max_cycles)
+        trunc = bool(self.lattice.steps[0] >= self.max_cycles)
         agents = self.agents
         obs = self._observations()
         info = self.lattice.metrics(0)
         out = (
             obs,
-            dict.fromkeys(agents, float(rewards[0])),
+            {a: float(rewards[0, self._index[a]]) for a in agents},
             dict.fromkeys(agents, term),
             dict.fromkeys(agents, trunc and not term),
             dict.fromkeys(agents, info),

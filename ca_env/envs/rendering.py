@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ca_env.render import frame_ranges, render_ascii, render_rgb, save_gif
+from ca_env.core.render import frame_ranges, render_ascii, render_rgb, save_gif
 
 RENDER_MODES = ["human", "rgb_array", "ansi"]
 
@@ -58,7 +58,7 @@ class WorldPainter:
                 "cairo",
                 "template",
             )
-            interactive = interactive and (os.environ.get("DISPLAY") or sys.platform != "linux")
+            interactive = interactive and bool(os.environ.get("DISPLAY") or sys.platform != "linux")
         except ImportError:
             interactive = False
         if not interactive:

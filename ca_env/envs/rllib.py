@@ -64,7 +64,7 @@ class LatticeMultiAgentEnv(MultiAgentEnv):
     """
 
     def __init__(self, config: dict[str, Any] | None = None, **kwargs: Any) -> None:
-        from ca_env.registration import make
+        from ca_env.envs.registration import make
 
         super().__init__()
         settings = {**dict(config or {}), **kwargs}
@@ -88,7 +88,7 @@ class LatticeMultiAgentEnv(MultiAgentEnv):
         else:
             mask = spaces.Box(0.0, 1.0, (cfg.num_actions,), dtype=np.float32)
             obs_space = spaces.Dict({"observations": flat, "action_mask": mask})
-        action_space = spaces.Discrete(cfg.num_actions)
+        action_space: spaces.Space = spaces.Discrete(cfg.num_actions)
         # one space object shared by all agents: identical agents, one RLModule
         self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, action_space)
@@ -98,17 +98,17 @@ class LatticeMultiAgentEnv(MultiAgentEnv):
 
     # ----------------------------------------------------------------- spaces
     # the dicts hold one object per agent, so every call returns the same object
-    def get_observation_space(self, agent_id: str) -> spaces.Space:
+    def get_observation_space(self, agent_id: Any) -> spaces.Space:
         try:
-            return self.observation_spaces[agent_id]
+            return self.observation_spaces[agent_id]  # type: ignore[index]
         except KeyError:
             raise ValueError(
                 f"unknown agent {agent_id!r} (agents are module_0..module_{len(self.possible_agents) - 1})"
             ) from None
 
-    def get_action_space(self, agent_id: str) -> spaces.Space:
+    def get_action_space(self, agent_id: Any) -> spaces.Space:
         try:
-            return self.action_spaces[agent_id]
+            return self.action_spaces[agent_id]  # type: ignore[index]
         except KeyError:
             raise ValueError(
                 f"unknown agent {agent_id!r} (agents are module_0..module_{len(self.possible_agents) - 1})"
@@ -121,7 +121,7 @@ class LatticeMultiAgentEnv(MultiAgentEnv):
         self._episode_over = False
         return self._convert(obs), infos
 
-    def step(self, action_dict: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+    def step(self, action_dict: dict[Any, Any]) -> tuple[dict, dict, dict, dict, dict]:  # type: ignore[override]
         if self._episode_over:
             raise RuntimeError(
                 "step() called after the episode ended (terminated or truncated); call reset()"
@@ -135,7 +135,7 @@ class LatticeMultiAgentEnv(MultiAgentEnv):
         truncateds = dict(truncations)
         terminateds["__all__"] = any(terminations.values())
         truncateds["__all__"] = any(truncations.values())
-        return self._convert(obs, set(self.agents)), rewards, terminateds, truncateds, infos
+        return self._convert(obs, {str(a) for a in self.agents}), rewards, terminateds, truncateds, infos
 
     @property
     def episode_over(self) -> bool:
@@ -153,7 +153,7 @@ class LatticeMultiAgentEnv(MultiAgentEnv):
         masks = np.stack([obs[a]["action_mask"] for a in names]).astype(np.float32)
         return {a: {"observations": f, "action_mask": m} for a, f, m in zip(names, flat, masks, strict=True)}
 
-    def render(self) -> np.ndarray | str | None:
+    def render(self) -> np.ndarray | str | None:  # type: ignore[override]
         return self.par.render()
 
     def close(self) -> None:
@@ -169,7 +169,7 @@ def register_rllib_envs() -> list[str]:
     env_config={...})`` builds a :class:`LatticeMultiAgentEnv`. Returns the ids registered."""
     from ray.tune.registry import register_env
 
-    from ca_env.registration import registry
+    from ca_env.envs.registration import registry
 
     for env_id in registry:
         register_env(env_id, functools.partial(_make_registered, env_id))
@@ -200,7 +200,7 @@ class StayBiasedPPOModule(DefaultPPOTorchRLModule):
 
     def setup(self) -> None:
         super().setup()
-        _raise_stay_logit(self, dict(self.model_config or {}).get("stay_bias", 0.0))
+        _raise_stay_logit(self, dict(self.model_config or {}).get("stay_bias", 0.0))  # type: ignore[arg-type]
 
 
 class StayBiasedMaskingPPOModule(ActionMaskingTorchRLModule):
@@ -209,4 +209,4 @@ class StayBiasedMaskingPPOModule(ActionMaskingTorchRLModule):
 
     def setup(self) -> None:
         super().setup()
-        _raise_stay_logit(self, dict(self.model_config or {}).get("stay_bias", 0.0))
+        _raise_stay_logit(self, dict(self.model_config or {}).get("stay_bias", 0.0))  # type: ignore[arg-type]

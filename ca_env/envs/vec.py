@@ -15,7 +15,8 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnv
 
-from ca_env.envs.batched import EnvConfig, LatticeBatch
+from ca_env.envs.batched import LatticeBatch
+from ca_env.envs.config import EnvConfig
 from ca_env.envs.parallel import InvalidActionError, SeedStream
 from ca_env.envs.rendering import WorldPainter, check_render_mode
 
@@ -117,7 +118,7 @@ class LatticeVecEnv(VecEnv):
         obs, self._mask, self._legal, rewards, terminated, _ = lat.step(self._actions, self._legal)
         obs = obs.reshape(self.num_envs, -1)
         self._actions = None
-        truncated = (lat.rounds() >= self.max_cycles) & ~terminated
+        truncated = (lat.steps >= self.max_cycles) & ~terminated
         done = terminated | truncated
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         if done.any():
@@ -135,7 +136,7 @@ class LatticeVecEnv(VecEnv):
             obs = self._observe()
         return (
             obs,
-            np.repeat(rewards.astype(np.float32), n),
+            rewards.astype(np.float32).reshape(-1),
             np.repeat(done, n),
             infos,
         )

@@ -56,7 +56,7 @@ def _max_states(text: str) -> int:
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``ca-env verify``."""
-    from ca_env.terrain import terrain_spec_help
+    from ca_env.core.terrain import terrain_spec_help
 
     p = sub.add_parser(
         "verify",
@@ -75,15 +75,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from ca_env.cli import CliError
 
     try:
         result = verify(args.rules, args.shape, args.terrain, args.scheduler, args.max_states)
     except VerifyError as exc:
-        raise CliError(str(exc)) from None
+        raise VerifyError(str(exc)) from None
     if args.trace_gif:
         if not result.traces:
-            raise CliError(f"--trace-gif {args.trace_gif}: nothing to draw, no property was violated")
+            raise VerifyError(f"--trace-gif {args.trace_gif}: nothing to draw, no property was violated")
         first = next(iter(result.traces.values()))
         save_trace_gif(first, result.terrain_obj, args.trace_gif)
     if args.json:

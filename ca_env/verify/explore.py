@@ -23,16 +23,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
+from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape
 from ca_env.rulelang import RuleSet
-from ca_env.terrain import Terrain
 
 SCHEDULERS = ("round-robin", "async")
 
 #: Offset codes folded into a state key (see :meth:`Explorer.offset_code`).
 _CODE_INVARIANT = 0  # flat (translation-invariant) terrain: position forgotten
 _CODE_PAST = 1  # robot entirely east of the last terrain feature: position forgotten
-_IDLE = -1  # "rule" of a round-robin step that processes a module no rule fires for
+IDLE = -1  # "rule" of a round-robin step that processes a module no rule fires for
 
 
 class VerifyError(ValueError):
@@ -74,7 +74,7 @@ class Exploration:
     keys: list[int]  # state index -> packed key
     parent: array  # state index -> BFS parent (-1 for the start)
     via_cell: array  # frame bit of the acting module in the parent's frame
-    via_rule: array  # rule index fired, or _IDLE
+    via_rule: array  # rule index fired, or IDLE
     edge_src: array
     edge_dst: array
     edge_dx: array  # x displacement of the move (sum of module x changes)
@@ -291,7 +291,7 @@ class Explorer:
             comp = grown
 
     def successors(self, key: int):
-        """Yield (successor key, dx, acting bit, rule or _IDLE, split, exact); sets self.last_matched."""
+        """Yield (successor key, dx, acting bit, rule or IDLE, split, exact); sets self.last_matched."""
         boards, proc, code = self.unpack(key)
         fx0 = self.fx0_of_code(code)
         obstacles = self.obstacle_board(fx0)
@@ -372,7 +372,7 @@ class Explorer:
                 new_proc = proc | low
                 if new_proc == occ:
                     new_proc = 0
-                yield self.pack(boards, new_proc, code), 0, low.bit_length() - 1, _IDLE, False, True
+                yield self.pack(boards, new_proc, code), 0, low.bit_length() - 1, IDLE, False, True
 
     # -- search ----------------------------------------------------------------------------
     def explore(self, max_states: int | None = None) -> Exploration:
@@ -381,7 +381,7 @@ class Explorer:
         start = self.start_key()
         index: dict[int, int] = {start: 0}
         keys = [start]
-        parent, via_cell, via_rule = array("q", [-1]), array("q", [-1]), array("b", [_IDLE])
+        parent, via_cell, via_rule = array("q", [-1]), array("q", [-1]), array("b", [IDLE])
         src, dst, wdx, exact_e, via_exact = array("q"), array("q"), array("b"), array("b"), array("b", [1])
         splits: list[int] = []
         deadlocks: list[int] = []

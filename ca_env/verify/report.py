@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 
 from ca_env.core.geometry import DIRECTION_NAMES, DIRECTIONS
+from ca_env.core.render import frame_ranges, render_ascii, render_rgb, save_gif
+from ca_env.core.terrain import Terrain, parse_terrain
 from ca_env.core.world import Shape, parse_shape
-from ca_env.render import frame_ranges, render_ascii, render_rgb, save_gif
 from ca_env.rulelang import RuleSet, load_rules
-from ca_env.terrain import Terrain, parse_terrain
-from ca_env.verify.explore import _IDLE, Exploration, Explorer
+from ca_env.verify.explore import IDLE, Exploration, Explorer
 from ca_env.verify.graph import find_non_progress_cycle
 
 HOLDS = "holds"
@@ -224,7 +224,7 @@ def _trace(
         hit = np.nonzero((pos[:, 0] == at[0]) & (pos[:, 1] == at[1]))[0]
         assert len(hit) == 1, f"no module at {at} in the replay"
         module = int(hit[0])
-        if k == _IDLE:
+        if k == IDLE:
             rule_name, move = "-", "stay"
         else:
             rule = explorer.rules.rules[k]

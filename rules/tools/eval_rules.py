@@ -18,6 +18,7 @@ import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.simulator import Simulator
+from ca_env.rulelang import load_rules
 
 
 @dataclass
@@ -68,7 +69,9 @@ def run_cell(
     chunk: int = 5,
 ) -> CellResult:
     """One (rules, shape, terrain) cell of the table, ``seeds`` worlds run as one batch."""
-    sim = Simulator(rules, shape=shape, terrain=terrain, batch=seeds, scheduler=scheduler, seed=seed)
+    sim = Simulator(
+        load_rules(rules), shape=shape, terrain=terrain, batch=seeds, scheduler=scheduler, seed=seed
+    )
     w = sim.world
     done_round = np.full(seeds, -1, dtype=np.int64)
     split = np.zeros(seeds, dtype=bool)

@@ -22,9 +22,9 @@ import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.world import parse_shape
-from ca_env.executor import PolicyRunner
 from ca_env.policies import Policy, RulePolicy
-from ca_env.switching import SwitchingPolicy
+from ca_env.policies.runner import PolicyRunner
+from ca_env.policies.switching import SwitchingPolicy
 
 
 def mixed_course(h: int) -> tuple[str, int]:

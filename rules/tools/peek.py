@@ -3,12 +3,13 @@
 import sys
 
 from ca_env.core import kernels as K
+from ca_env.core.render import render_ascii
 from ca_env.core.simulator import Simulator
-from ca_env.render import render_ascii
+from ca_env.rulelang import load_rules
 
 rules, shape, terrain, rounds, every = sys.argv[1:6]
 seed = int(sys.argv[6]) if len(sys.argv) > 6 else 0
-sim = Simulator(rules, shape=shape, terrain=terrain, seed=seed)
+sim = Simulator(load_rules(rules), shape=shape, terrain=terrain, seed=seed)
 w = sim.world
 for _ in range(int(rounds) // int(every)):
     sim.run(int(every))

@@ -10,7 +10,6 @@ with the loader and run in the compiled kernel.
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 
 import numba as nb
@@ -18,7 +17,8 @@ import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import DIRECTION_NAMES, EMPTY, MODULE, OBSTACLE
-from ca_env.policies import Decision, Policy
+from ca_env.core.local import NEIGHBOURS, neighbourhood_space
+from ca_env.policies.base import Decision, Policy
 
 #: rule-language symbol for each set of categories a merged cell may take (stateless sets)
 _SYMBOLS = {
@@ -29,19 +29,6 @@ _SYMBOLS = {
     frozenset({OBSTACLE, MODULE}): "X",
     frozenset({EMPTY, OBSTACLE, MODULE}): "?",
 }
-_NEIGHBOURS = [(r, c) for r in range(3) for c in range(3) if (r, c) != (1, 1)]
-
-
-def neighbourhood_space(num_states: int = 1) -> np.ndarray:
-    """Every 3x3 neighbourhood, (K, 3, 3) uint8 categories; row index grows north."""
-    if num_states != 1:
-        raise NotImplementedError("tabulating policies with module states is not supported yet")
-    cats = MODULE + num_states
-    combos = np.array(list(itertools.product(range(cats), repeat=8)), dtype=np.uint8)  # (3**8, 8)
-    out = np.full((len(combos), 3, 3), MODULE, dtype=np.uint8)
-    for k, (r, c) in enumerate(_NEIGHBOURS):
-        out[:, r, c] = combos[:, k]
-    return out
 
 
 @nb.njit(cache=True)
@@ -65,7 +52,7 @@ def _codes(windows: np.ndarray) -> np.ndarray:
     """Base-3 index of each 3x3 neighbourhood's 8 outer cells, the order of neighbourhood_space."""
     r = (windows.shape[1] - 1) // 2
     code = np.zeros(len(windows), dtype=np.int64)
-    for row, col in _NEIGHBOURS:
+    for row, col in NEIGHBOURS:
         code = code * 3 + np.minimum(windows[:, r - 1 + row, r - 1 + col], MODULE)
     return code
 
@@ -113,11 +100,11 @@ class LookupTablePolicy(Policy):
         lines += [f"name: {name or self.name}", "exclusive: yes", ""]
         serial = 0
         for d in range(1, len(DIRECTION_NAMES)):
-            patterns = [tuple(frozenset({int(windows[k, r, c])}) for r, c in _NEIGHBOURS)
+            patterns = [tuple(frozenset({int(windows[k, r, c])}) for r, c in NEIGHBOURS)
                         for k in np.flatnonzero(moves == d)]  # fmt: skip
             for pattern in _merge(patterns):
                 serial += 1
-                cells = dict(zip(_NEIGHBOURS, pattern, strict=True))
+                cells = dict(zip(NEIGHBOURS, pattern, strict=True))
                 lines.append(f"rule T{serial}: move {DIRECTION_NAMES[d]}")
                 for row in (2, 1, 0):  # north first
                     symbols = ["@" if (row, col) == (1, 1) else _SYMBOLS[cells[row, col]] for col in range(3)]

@@ -1,10 +1,14 @@
 """One evaluation protocol for every policy: random round-robin, fixed seed, fixed rounds.
 
-:func:`evaluate` takes any :class:`ca_env.policies.Policy` and dispatches:
+:func:`evaluate` is the one function that scores a policy: the benchmark, the training scripts'
+closing evaluation and ``train/evaluate.py`` all call it. A task is built from the env id it
+names (:func:`task_config`: the id's registered kwargs, overridden by the task's), played under
+the paper's semantics, the env's ``schedule="turns"`` (each module acts on what it sees at its
+own turn). :func:`evaluate` takes any :class:`ca_env.policies.Policy` and dispatches:
 
 * :class:`~ca_env.policies.RulePolicy` -> the compiled :class:`~ca_env.core.simulator.Simulator`
   (the fast path; identical semantics to the executor, see ``tests/test_bench.py``);
-* anything else -> :class:`ca_env.executor.PolicyRunner` (the paper's exact semantics: each
+* anything else -> :class:`ca_env.policies.runner.PolicyRunner` (the paper's exact semantics: each
   module observes at its own turn under random round-robin).
 
 Both are stepped one round at a time so the trace has every round's centroid, westmost column
@@ -27,6 +31,8 @@ import numpy as np
 from ca_env.bench.scoring import CellMetrics, Trace, measure
 from ca_env.bench.suite import Task
 from ca_env.core import kernels as K
+from ca_env.envs.config import EnvConfig
+from ca_env.envs.registration import env_config
 from ca_env.policies import Policy, RulePolicy, make_policy
 
 SCHEDULER = "round-robin"
@@ -49,10 +55,10 @@ def available_reference_policies() -> list[str]:
 
 
 def _switch_factory() -> Any:
-    """The rule-set switcher's policy class, when ``ca_env.switching`` provides one."""
-    if importlib.util.find_spec("ca_env.switching") is None:
+    """The rule-set switcher's policy class, when ``ca_env.policies.switching`` provides one."""
+    if importlib.util.find_spec("ca_env.policies.switching") is None:
         return None
-    import ca_env.switching as switching
+    import ca_env.policies.switching as switching
 
     for attr in ("make_switch_policy", "SwitchingPolicy", "SwitchPolicy"):
         if hasattr(switching, attr):
@@ -65,7 +71,7 @@ def resolve_policy(spec: str) -> Policy:
     if spec == "switch":
         factory = _switch_factory()
         if factory is None:
-            raise ValueError("policy 'switch': ca_env.switching provides no switching policy yet")
+            raise ValueError("policy 'switch': ca_env.policies.switching provides no switching policy yet")
         return factory()
     return make_policy(spec)
 
@@ -83,7 +89,7 @@ def policy_digest(spec: str) -> str:
         elif spec == "switch":
             for name in ("eight.rules", "twentytwo.rules"):
                 h.update(importlib.resources.files("ca_env.rulesets").joinpath(name).read_bytes())
-            found = importlib.util.find_spec("ca_env.switching")
+            found = importlib.util.find_spec("ca_env.policies.switching")
             if found is not None and found.origin:
                 h.update(Path(found.origin).read_bytes())
         else:
@@ -105,21 +111,36 @@ def uses_fast_path(policy: Policy) -> bool:
     return isinstance(policy, RulePolicy) and type(policy).act is RulePolicy.act
 
 
+def task_config(task: Task) -> EnvConfig:
+    """The world a task plays: its env id's configuration with the task's kwargs, under the
+    benchmark's schedule (a bad task fails here with the env's own error)."""
+    config, _ = env_config(task.env_id, **task.env_kwargs(), schedule="turns")
+    if config.scheduler != SCHEDULER:
+        raise ValueError(f"task {task.name}: the protocol runs {SCHEDULER}, not {config.scheduler}")
+    return config
+
+
 def _make_driver(policy: Policy, task: Task, seed: int) -> tuple[Any, str]:
     """An object with ``.run(rounds)`` and ``.world`` that plays the task with this policy."""
+    config = task_config(task)
     if uses_fast_path(policy):
         from ca_env.core.simulator import Simulator
+        from ca_env.rulelang import load_rules
 
         sim = Simulator(
-            policy.rules, shape=task.shape, terrain=task.resolved_terrain(), scheduler=SCHEDULER, seed=seed
+            load_rules(policy.rules),
+            shape=config.shape,
+            terrain=config.terrain,
+            scheduler=SCHEDULER,
+            seed=seed,
         )
         return sim, "simulator"
-    from ca_env.executor import PolicyRunner
+    from ca_env.policies.runner import PolicyRunner
 
     runner = PolicyRunner(
         policy,
-        shape=task.shape,
-        terrain=task.resolved_terrain(),
+        shape=config.shape,
+        terrain=config.terrain,
         scheduler=SCHEDULER,
         seed=seed,
         check_connectivity=True,

@@ -14,7 +14,10 @@ import importlib.util
 import re
 import sys
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the config module imports numpy; `import ca_env` stays light
+    from ca_env.envs.config import EnvConfig
 
 PARALLEL_ENTRY_POINT = "ca_env.envs.parallel:LatticeParallelEnv"
 AEC_ENTRY_POINT = "ca_env.envs.aec:RoundRobinAECEnv"
@@ -59,6 +62,17 @@ def _kwargs(id: str, kwargs: dict[str, Any]) -> dict[str, Any]:
     merged = {"max_cycles": DEFAULT_MAX_CYCLES, **_spec(id).kwargs}
     merged.update(kwargs)
     return merged
+
+
+def env_config(id: str, **kwargs: Any) -> tuple[EnvConfig, int]:
+    """The validated :class:`EnvConfig` and ``max_cycles`` a registered id gives with these
+    overrides: what ``make(id, **kwargs)`` would build, without building it."""
+    from ca_env.envs.config import EnvConfig
+
+    merged = _kwargs(id, kwargs)
+    max_cycles = int(merged.pop("max_cycles"))
+    merged.pop("render_mode", None)
+    return EnvConfig(**merged).validated(), max_cycles
 
 
 def make(id: str, **kwargs: Any):
@@ -149,3 +163,17 @@ register(
     {"shape": "10x5x2", "terrain": "flat"},
     "Two stacked 10x5 layers, face-connected through the layers, on flat ground.",
 )
+for name_, kwargs_, what_ in (
+    ("Locomotion", {"shape": "10x5", "terrain": "flat"}, "A 10x5 robot walking east on flat ground"),
+    (
+        "Obstacles",
+        {"shape": "10x5", "terrain": "step:x=16,h=3"},
+        "A 10x5 robot that meets a step 3 high at x=16",
+    ),
+    ("Layers", {"shape": "10x5x2", "terrain": "flat"}, "Two stacked 10x5 layers on flat ground"),
+):
+    register(
+        f"ca_env/{name_}-v1",
+        {**kwargs_, "schedule": "turns"},
+        f"{what_}, under the paper's schedule: each module acts on what it sees at its own turn.",
+    )

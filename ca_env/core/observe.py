@@ -8,7 +8,7 @@ A module's observation is its Moore neighbourhood of range r in its own layer, a
 
 where there are ``state_bits(num_states)`` state-bit channels (none for stateless robots). The
 encoding is one function, :func:`_encode`, used by the gather kernels and by :func:`one_hot`
-(which encodes category arrays such as :func:`ca_env.executor.neighbourhoods` returns), and
+(which encodes category arrays such as :func:`ca_env.policies.runner.neighbourhoods` returns), and
 :func:`categories_from_observation` inverts it so any :class:`ca_env.policies.Policy` can act on
 env observations.
 """
@@ -54,7 +54,7 @@ def _encode(cat, out, row, col, nbits):
 
 
 @nb.njit(inline="always")
-def _observe_one(cells, pos, x0, y0, b, i, radius, nbits, obs, mask, n_state_choices):
+def observe_one(cells, pos, x0, y0, b, i, radius, nbits, obs, mask, n_state_choices):
     """Fill ``obs`` (C, k, k) and ``mask`` (9 * S,) for module i of world b; return its legal bits."""
     side = 2 * radius + 1
     z = pos[b, i, 2]
@@ -77,7 +77,7 @@ def observe_all(cells, pos, x0, y0, radius, nbits, n_state_choices, obs, mask, l
     ``legal`` (B, N) int64 9-bit legal-move masks."""
     for b in nb.prange(pos.shape[0]):
         for i in range(pos.shape[1]):
-            legal[b, i] = _observe_one(
+            legal[b, i] = observe_one(
                 cells, pos, x0, y0, b, i, radius, nbits, obs[b, i], mask[b, i], n_state_choices
             )
 
@@ -87,7 +87,7 @@ def observe_all_serial(cells, pos, x0, y0, radius, nbits, n_state_choices, obs, 
     """:func:`observe_all` on the calling thread (small batches: no thread-team start-up)."""
     for b in range(pos.shape[0]):
         for i in range(pos.shape[1]):
-            legal[b, i] = _observe_one(
+            legal[b, i] = observe_one(
                 cells, pos, x0, y0, b, i, radius, nbits, obs[b, i], mask[b, i], n_state_choices
             )
 
@@ -95,7 +95,7 @@ def observe_all_serial(cells, pos, x0, y0, radius, nbits, n_state_choices, obs, 
 @nb.njit(cache=True)
 def observe_module(cells, pos, x0, y0, b, i, radius, nbits, n_state_choices, obs, mask):
     """One module (the AEC view's turn); returns its 9-bit legal mask."""
-    return _observe_one(cells, pos, x0, y0, b, i, radius, nbits, obs, mask, n_state_choices)
+    return observe_one(cells, pos, x0, y0, b, i, radius, nbits, obs, mask, n_state_choices)
 
 
 @nb.njit(parallel=True, cache=True)

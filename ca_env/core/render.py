@@ -11,7 +11,7 @@ import os
 import numpy as np
 from PIL import Image
 
-from ca_env.terrain import Terrain
+from ca_env.core.terrain import Terrain
 
 __all__ = [
     "COLOR_FLOOR",

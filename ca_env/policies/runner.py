@@ -22,41 +22,15 @@ import numba as nb
 import numpy as np
 
 from ca_env.core import kernels as K
-from ca_env.core.geometry import DIRECTIONS, MODULE
+from ca_env.core.geometry import DIRECTIONS
+from ca_env.core.local import gather_neighbourhoods
 from ca_env.core.rng import rng_bounded, rng_permute
 from ca_env.core.simulator import SCHEDULERS, RunSummary, summarize
+from ca_env.core.step import execute_actions
+from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape, WorldBatch
-from ca_env.policies import Policy, make_policy
-from ca_env.terrain import Terrain
-
-
-@nb.njit(parallel=True, cache=True)
-def gather_neighbourhoods(cells, pos, x0, y0, b_idx, i_idx, radius, out, legal):
-    """``out[m]`` = categories around module ``i_idx[m]`` of world ``b_idx[m]`` (row = dy + r),
-    ``legal[m]`` its 9-bit legal-move mask."""
-    side = 2 * radius + 1
-    for m in nb.prange(b_idx.shape[0]):
-        b = b_idx[m]
-        i = i_idx[m]
-        z = pos[b, i, 2]
-        gx = pos[b, i, 0] - x0[b]
-        gy = pos[b, i, 1] - y0
-        for row in range(side):
-            for col in range(side):
-                out[m, row, col] = cells[b, z, gy + row - radius, gx + col - radius] & 0x7F
-        legal[m] = K.legal_mask(cells, b, z, gx, gy)
-
-
-def neighbourhoods(world: WorldBatch, b_idx: np.ndarray, i_idx: np.ndarray, radius: int) -> np.ndarray:
-    """(M, 2r+1, 2r+1) uint8 categories around the given modules (see ca_env.policies)."""
-    if radius > min(world.radius_x, world.radius_y):
-        raise ValueError(f"radius {radius} exceeds the world's margin ({world.radius_x}, {world.radius_y})")
-    b_idx = np.ascontiguousarray(b_idx, dtype=np.int64)
-    i_idx = np.ascontiguousarray(i_idx, dtype=np.int64)
-    out = np.empty((len(b_idx), 2 * radius + 1, 2 * radius + 1), dtype=np.uint8)
-    legal = np.empty(len(b_idx), dtype=np.int64)
-    gather_neighbourhoods(world.cells, world.pos, world.x0, world.y0, b_idx, i_idx, radius, out, legal)
-    return out
+from ca_env.policies.base import Policy
+from ca_env.policies.registry import make_policy
 
 
 @nb.njit(parallel=True, cache=True)
@@ -268,7 +242,7 @@ class PolicyRunner:
             self._count_rules(b_idx, rules, np.ones(len(b_idx), dtype=np.bool_))
             acted[:] = ((moves != 0) | (new_states >= 0)).reshape(batch, n).sum(axis=1)
             dead = (acted == 0) & self.policy.deterministic
-            K.execute_actions(
+            execute_actions(
                 w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, self.log,
                 moves.reshape(batch, n), new_states.reshape(batch, n), w.tmap, w.terrain.x_min,
                 w.terrain.y_min, w.radius_x, w.radius_y, self.check_connectivity,
@@ -332,4 +306,4 @@ class PolicyRunner:
         return [self.summary(b) for b in range(self.world.batch)]
 
 
-__all__ = ["PolicyRunner", "gather_neighbourhoods", "neighbourhoods", "MODULE"]
+__all__ = ["PolicyRunner"]

@@ -3,137 +3,24 @@
 A checkpoint is the stable-baselines3 zip written by ``train/`` with a member ``ca_env.json``
 that records the algorithm and the env kwargs the network was trained on (observation range,
 module states). :class:`LearnedPolicy` re-encodes the executor's neighbourhood categories with
-the env's own one-hot encoder (:func:`ca_env.envs.observe.one_hot`), so the network sees in
+the env's own one-hot encoder (:func:`ca_env.core.observe.one_hot`), so the network sees in
 evaluation exactly the inputs it saw in training, and masks illegal moves before it picks one.
 
 ``make_policy("path/model.zip")`` loads one (``.zip`` is registered in
-:data:`ca_env.policies.POLICY_LOADERS`). Needs the ``rl`` extra (torch, stable-baselines3).
+:data:`ca_env.policies.registry.POLICY_LOADERS`). Needs the ``rl`` extra (torch, stable-baselines3).
 """
 
 from __future__ import annotations
 
-import functools
-import json
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ca_env.core.geometry import DIRECTIONS, MODULE, NUM_ACTIONS
-from ca_env.policies import Decision, Policy
-
-#: name of the JSON member inside the SB3 zip
-CONFIG_MEMBER = "ca_env.json"
-#: value of its "format" key
-CHECKPOINT_FORMAT = "ca_env-learned-v1"
-#: algorithm name in the JSON -> (module, class)
-ALGORITHMS = {
-    "ppo": ("stable_baselines3", "PPO"),
-    "maskable_ppo": ("sb3_contrib", "MaskablePPO"),
-}
-
-
-#: values of the config key "shield"
-SHIELDS = ("none", "local")
-
-
-@functools.lru_cache(maxsize=1)
-def local_safety_table() -> np.ndarray:
-    """(3**8,) int64 9-bit masks, in :func:`ca_env.tabulate.neighbourhood_space` order: bit d set
-    when moving the centre module in direction d leaves every module of the 3x3 window (the mover
-    at its destination included) face-connected *inside the window*.
-
-    Such a move can never split a connected robot: any path through the vacated cell enters and
-    leaves through window cells, which stay connected. It is a sufficient test, not a necessary
-    one (it forbids some moves that are safe because of a path outside the window).
-    """
-    from ca_env.tabulate import neighbourhood_space
-
-    windows = neighbourhood_space() >= MODULE  # (K, 3, 3) occupancy, row = dy + 1
-    masks = np.ones(len(windows), dtype=np.int64)  # staying is always safe
-    for d in range(1, NUM_ACTIONS):
-        dx, dy = DIRECTIONS[d]
-        occ = windows.copy()
-        occ[:, 1, 1] = False
-        occ[:, 1 + dy, 1 + dx] = True
-        reach = np.zeros_like(occ)
-        reach[:, 1 + dy, 1 + dx] = True  # flood from the mover's destination
-        for _ in range(8):
-            grown = reach.copy()
-            grown[:, 1:, :] |= reach[:, :-1, :]
-            grown[:, :-1, :] |= reach[:, 1:, :]
-            grown[:, :, 1:] |= reach[:, :, :-1]
-            grown[:, :, :-1] |= reach[:, :, 1:]
-            reach = grown & occ
-        connected = (reach == occ).all(axis=(1, 2))
-        masks |= connected.astype(np.int64) << d
-    return masks
-
-
-def safe_move_masks(neighbourhoods: np.ndarray) -> np.ndarray:
-    """(M,) 9-bit masks of the moves that pass :func:`local_safety_table` for (M, k, k) categories."""
-    cats = np.asarray(neighbourhoods)
-    r = (cats.shape[1] - 1) // 2
-    code = np.zeros(len(cats), dtype=np.int64)
-    for row in range(3):
-        for col in range(3):
-            if (row, col) != (1, 1):
-                code = code * 3 + np.minimum(cats[:, r - 1 + row, r - 1 + col], MODULE)
-    return local_safety_table()[code]
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used: names the file and what is wrong."""
-
-
-def read_checkpoint_config(path: str | Path) -> dict[str, Any]:
-    """The ``ca_env.json`` of a checkpoint, checked for the keys a policy needs."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(
-            f"{path}: not a zip archive (an SB3 checkpoint is a .zip written by model.save)"
-        )
-    try:
-        with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
-            if CONFIG_MEMBER not in names:
-                raise CheckpointError(
-                    f"{path}: no {CONFIG_MEMBER} inside (missing config; save it with train/common.save_checkpoint)"
-                )
-            if "data" not in names or "policy.pth" not in names:
-                raise CheckpointError(f"{path}: not an SB3 checkpoint (no 'data' / 'policy.pth' member)")
-            meta = json.loads(archive.read(CONFIG_MEMBER).decode("utf-8"))
-    except (zipfile.BadZipFile, json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from None
-    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(
-            f"{path}: {CONFIG_MEMBER} has format {meta.get('format')!r}, expected {CHECKPOINT_FORMAT!r}"
-        )
-    if meta.get("algo") not in ALGORITHMS:
-        raise CheckpointError(
-            f"{path}: unknown algorithm {meta.get('algo')!r} (one of {', '.join(ALGORITHMS)})"
-        )
-    kwargs = meta.get("env_kwargs")
-    if (
-        not isinstance(kwargs, dict)
-        or not isinstance(kwargs.get("obs_range"), int)
-        or kwargs["obs_range"] < 1
-    ):
-        raise CheckpointError(f"{path}: {CONFIG_MEMBER} lacks an integer env_kwargs.obs_range >= 1")
-    if not isinstance(kwargs.get("num_states", 1), int) or kwargs.get("num_states", 1) < 1:
-        raise CheckpointError(f"{path}: env_kwargs.num_states must be an integer >= 1")
-    if not isinstance(meta.get("deterministic", True), bool):
-        raise CheckpointError(
-            f"{path}: deterministic must be true or false, got {meta.get('deterministic')!r}"
-        )
-    if not isinstance(meta.get("stay_margin", 0.0), int | float):
-        raise CheckpointError(f"{path}: stay_margin must be a number, got {meta.get('stay_margin')!r}")
-    if meta.get("shield", "none") not in SHIELDS:
-        raise CheckpointError(f"{path}: unknown shield {meta.get('shield')!r} (one of {', '.join(SHIELDS)})")
-    return meta
+from ca_env.core.geometry import MODULE, NUM_ACTIONS
+from ca_env.core.local import safe_move_masks
+from ca_env.policies.base import Decision, Policy
+from ca_env.policies.checkpoint import ALGORITHMS, CheckpointError, read_checkpoint_config
 
 
 class LearnedPolicy(Policy):
@@ -141,7 +28,7 @@ class LearnedPolicy(Policy):
 
     ``deterministic=True`` takes the most probable legal action (tabulates into rules);
     ``False`` samples from the masked action distribution with the executor's rng. With the
-    checkpoint's ``shield == "local"`` the moves that fail :func:`local_safety_table` are masked
+    checkpoint's ``shield == "local"`` the moves that fail :func:`ca_env.core.local.local_safety_table` are masked
     too, exactly as they were in training.
     """
 
@@ -153,7 +40,7 @@ class LearnedPolicy(Policy):
         name: str = "learned",
         stay_margin: float | None = None,
     ) -> None:
-        from ca_env.envs.observe import num_channels
+        from ca_env.core.observe import num_channels
 
         self.model = model
         self.meta = meta
@@ -218,7 +105,7 @@ class LearnedPolicy(Policy):
         """(M, 9S) action logits of the network for (M, k, k) categories, k >= 2r+1 (centre-cropped)."""
         import torch
 
-        from ca_env.envs.observe import one_hot
+        from ca_env.core.observe import one_hot
 
         cats = np.asarray(neighbourhoods)
         r = (cats.shape[1] - 1) // 2
@@ -256,8 +143,3 @@ class LearnedPolicy(Policy):
             target = actions // NUM_ACTIONS
             new_states = np.where(target == centre.astype(np.int64) - MODULE, -1, target)
         return Decision(moves.astype(np.int64), new_states.astype(np.int64))
-
-
-def load_learned_policy(path: str | Path) -> LearnedPolicy:
-    """The ``POLICY_LOADERS[".zip"]`` entry: the policy as the checkpoint says to run it."""
-    return LearnedPolicy.load(path)

@@ -36,7 +36,7 @@ keeps it, so a 2D robot never splits, whatever the course (``tests/test_switchin
 round by round). Stacked layers are not covered: the argument is per layer, and layers that
 move at different speeds drift apart (the 22-rule set alone splits 4x3x3 robots so, by chance).
 
-This is a Python policy (run it with ``ca_env.executor.PolicyRunner``), not a rule file: "no
+This is a Python policy (run it with ``ca_env.policies.runner.PolicyRunner``), not a rule file: "no
 active or settled module, no raised obstacle and no terrain edge in 5x5" and the ring test have
 no one-symbol test in the rule language. ``act`` is vectorized over the batch (no loop over
 modules).
@@ -49,7 +49,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ca_env.core.geometry import DIRECTIONS, MODULE, OBSTACLE
-from ca_env.policies import Decision, Policy, RulePolicy
+from ca_env.policies.base import Decision, Policy
+from ca_env.policies.rulesets import RulePolicy
 from ca_env.rulelang import load_rules
 
 INACTIVE = MODULE  # state 0: structure that has only known the 8-rule behaviour
@@ -209,5 +210,6 @@ class SwitchingPolicy(Policy):
         states22 = np.where(hold, -1, states22)
         states = np.where(take22, states22, -1)
         n8 = len(self.eight.rules.rule_names)
+        assert d8.rules is not None and d22.rules is not None  # rule-set decisions name their rules
         rules = np.where(take8, d8.rules, np.where(take22 & ~hold & (d22.rules >= 0), d22.rules + n8, -1))
         return Decision(moves.astype(np.int64), states.astype(np.int64), rules.astype(np.int64))

@@ -50,19 +50,13 @@ from ca_env.core.geometry import (
     OBSTACLE,
     num_categories,
 )
+from ca_env.core.rules import RuleTables
+from ca_env.rulelang.compile import compile_tables
+from ca_env.rulelang.errors import RuleFileError
 
 #: Names of the rule sets shipped in ``rules/``.
 BUILTIN_RULE_SETS = ("five", "eight", "twentytwo")
 _RESERVED = set("?.O#nX@")
-_MAX_WINDOW_CELLS = 64  # one uint64 bit board per category
-
-
-class RuleFileError(ValueError):
-    """A malformed rule file; ``str()`` is ``file:line:col: message``."""
-
-    def __init__(self, source: str, line: int, col: int, message: str) -> None:
-        super().__init__(f"{source}:{line}:{col}: {message}")
-        self.source, self.line, self.col, self.message = source, line, col, message
 
 
 @dataclass(frozen=True)
@@ -92,12 +86,10 @@ class Rule:
 
 @dataclass(frozen=True, eq=False)
 class RuleSet:
-    """A validated rule set plus its compiled bit-board matcher.
+    """A validated rule set: the rules as written, and the tables the core runs (``tables``).
 
-    The matcher lays the window ``dx in [-radius_x, radius_x]``, ``dy in [-radius_y,
-    radius_y]`` out as bits ``(dy + radius_y) * (2 * radius_x + 1) + (dx + radius_x)``;
-    rule k fires when, for every category c, the cells holding c are outside
-    ``forbid[k, c]``.
+    ``forbid``, ``moves``, ``set_states`` and the window radii are those of
+    :class:`ca_env.core.rules.RuleTables` (see there for the bit layout).
     """
 
     name: str
@@ -107,11 +99,27 @@ class RuleSet:
     state_symbols: tuple[str, ...]
     initial_state: int
     exclusive: bool
-    radius_x: int
-    radius_y: int
-    forbid: np.ndarray  # (K, C) uint64
-    moves: np.ndarray  # (K,) int64 direction index
-    set_states: np.ndarray  # (K,) int64, -1 keeps the state
+    tables: RuleTables
+
+    @property
+    def radius_x(self) -> int:
+        return self.tables.radius_x
+
+    @property
+    def radius_y(self) -> int:
+        return self.tables.radius_y
+
+    @property
+    def forbid(self) -> np.ndarray:
+        return self.tables.forbid
+
+    @property
+    def moves(self) -> np.ndarray:
+        return self.tables.moves
+
+    @property
+    def set_states(self) -> np.ndarray:
+        return self.tables.set_states
 
     @property
     def num_states(self) -> int:
@@ -159,8 +167,11 @@ _RULE_HEADER = re.compile(
 _KEY_LINE = re.compile(r"^(?P<key>[a-z_]+)\s*:\s*(?P<value>[^#]*?)\s*(#.*)?$")
 
 
-def load_rules(name_or_path: str | Path) -> RuleSet:
-    """Load a shipped rule set by name (``five``, ``eight``, ``twentytwo``) or a file path."""
+def load_rules(name_or_path: str | Path | RuleSet) -> RuleSet:
+    """Load a shipped rule set by name (``five``, ``eight``, ``twentytwo``) or a file path
+    (a RuleSet passes through, so callers may take either)."""
+    if isinstance(name_or_path, RuleSet):
+        return name_or_path
     text_name = str(name_or_path)
     if text_name in BUILTIN_RULE_SETS:
         resource = importlib.resources.files("ca_env.rulesets") / f"{text_name}.rules"
@@ -238,7 +249,8 @@ def parse_rules(text: str, source: str = "<string>") -> RuleSet:
     if exclusive:
         _check_exclusive(rules, n_cats, source)
     name = header.get("name", (Path(source).stem, 0, 0))[0]
-    return _compile(name, source, rules, states, symbols, initial, exclusive)
+    tables = compile_tables(name, source, rules, len(states), initial)
+    return RuleSet(name, source, tuple(rules), states, symbols, initial, exclusive, tables)
 
 
 def _parse_states(header, source) -> tuple[tuple[str, ...], tuple[str, ...], int]:
@@ -427,36 +439,3 @@ def _check_exclusive(rules: list[Rule], n_cats: int, source: str) -> None:
                 f"rules {first.name} (line {first.line}) and {second.name} can match the same "
                 "neighbourhood, but the set is declared exclusive",
             )
-
-
-def _compile(name, source, rules, states, symbols, initial, exclusive) -> RuleSet:
-    offsets = [o for r in rules for o in r.cells] + [tuple(DIRECTIONS[r.move]) for r in rules]
-    rx = max(1, max(abs(o[0]) for o in offsets))
-    ry = max(1, max(abs(o[1]) for o in offsets))
-    width = 2 * rx + 1
-    if width * (2 * ry + 1) > _MAX_WINDOW_CELLS:
-        raise RuleFileError(
-            source, rules[0].line, 1, f"patterns span {width}x{2 * ry + 1} cells; at most 64 fit"
-        )
-    n_cats = num_categories(len(states))
-    forbid = np.zeros((len(rules), n_cats), dtype=np.uint64)
-    for k, rule in enumerate(rules):
-        for (dx, dy), allowed in rule.cells.items():
-            bit = np.uint64(1) << np.uint64((dy + ry) * width + (dx + rx))
-            for c in range(n_cats):
-                if c not in allowed:
-                    forbid[k, c] |= bit
-    return RuleSet(
-        name=name,
-        source=source,
-        rules=tuple(rules),
-        states=states,
-        state_symbols=symbols,
-        initial_state=initial,
-        exclusive=exclusive,
-        radius_x=rx,
-        radius_y=ry,
-        forbid=forbid,
-        moves=np.array([r.move for r in rules], dtype=np.int64),
-        set_states=np.array([r.set_state for r in rules], dtype=np.int64),
-    )

@@ -1,0 +1,239 @@
+"""The compiled RL step: a round of externally chosen actions, then the new observations.
+
+Every env view (ParallelEnv, AEC, VecEnv, RLlib) and the sync scheduler of
+:class:`ca_env.policies.PolicyRunner` execute actions through :func:`execute_round`: actions
+chosen on the round's opening state run in a fresh random order per world, and a move that is
+no longer legal at its turn is skipped (and counted).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from ca_env.core import kernels as K
+from ca_env.core.geometry import NUM_ACTIONS
+from ca_env.core.observe import observe_one
+from ca_env.core.rng import rng_permute
+
+#: an empty move log, for steps that record none
+NO_LOG = np.zeros((1, 0, 4), dtype=np.int64)
+
+
+@nb.njit(cache=True, inline="always")
+def execute_round(
+    b, cells, pos, state, x0, y0, rng, stats, log, directions, new_states, tmap, tx0, ty0, rx, ry, check_conn
+):
+    """World b: the chosen (direction, new state) of every module, in a fresh random order."""
+    n = pos.shape[1]
+    order = np.empty(n, dtype=np.int64)
+    wpos = np.empty((1, n, 3), dtype=np.int64)
+    stack = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        order[i] = i
+    rng_permute(rng[b], order)
+    K.execute_in_order(
+        cells, pos, state, stats, x0, y0, b, order, directions, new_states, log, stats[b, K.S_ROUNDS] + 1
+    )
+    K.end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack)
+
+
+@nb.njit(parallel=True, cache=True)
+def execute_actions(
+    cells, pos, state, x0, y0, rng, stats, log, actions, new_states, tmap, tx0, ty0, rx, ry, check_conn
+):
+    """One round of externally chosen (B, N) directions and new states for every world."""
+    for b in nb.prange(pos.shape[0]):
+        execute_round(
+            b,
+            cells,
+            pos,
+            state,
+            x0,
+            y0,
+            rng,
+            stats,
+            log,
+            actions[b],
+            new_states[b],
+            tmap,
+            tx0,
+            ty0,
+            rx,
+            ry,
+            check_conn,
+        )
+
+
+@nb.njit(inline="always")
+def _round_of_world(
+    b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
+    tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+):  # fmt: skip
+    """World b's round: decode and mask its actions, execute them in a fresh random order
+    (:func:`execute_round`), book-keep, observe."""
+    n = pos.shape[1]
+    directions = np.empty(n, dtype=np.int64)
+    new_states = np.empty(n, dtype=np.int64)
+    masked_out = 0
+    for i in range(n):
+        a = actions[b, i]
+        d = a % NUM_ACTIONS
+        s = -1
+        if num_states > 1:
+            s = a // NUM_ACTIONS
+            if s == state[b, i]:
+                s = -1
+        if (legal[b, i] >> d) & 1 == 0:
+            d = 0
+            masked_out += 1
+        directions[i] = d
+        new_states[i] = s
+    illegal[b] = masked_out
+    before[b, 0] = stats[b, K.S_SUM_X]
+    before[b, 1] = stats[b, K.S_SKIPPED]
+    execute_round(
+        b,
+        cells,
+        pos,
+        state,
+        x0,
+        y0,
+        rng,
+        stats,
+        log,
+        directions,
+        new_states,
+        tmap,
+        tx0,
+        ty0,
+        rx,
+        ry,
+        check_conn,
+    )
+    if stats[b, K.S_STATUS] == K.STATUS_OK:
+        for i in range(n):
+            new_legal[b, i] = observe_one(
+                cells, pos, x0, y0, b, i, radius, nbits, obs[b, i], mask[b, i], num_states
+            )
+
+
+@nb.njit(parallel=True, cache=True)
+def round_and_observe(
+    cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
+    tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+):  # fmt: skip
+    """The RL step of every world on numba's thread team (one fork/join per step)."""
+    for b in nb.prange(pos.shape[0]):
+        _round_of_world(
+            b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
+            tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+        )  # fmt: skip
+
+
+@nb.njit(cache=True)
+def round_and_observe_serial(
+    cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
+    tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+):  # fmt: skip
+    """:func:`round_and_observe` on the calling thread (one world: no thread team to start)."""
+    for b in range(pos.shape[0]):
+        _round_of_world(
+            b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
+            tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+        )  # fmt: skip
+
+
+@nb.njit(cache=True)
+def begin_round(rng, b, turn_order):
+    """World b's round-robin order: a fresh permutation from its stream (the simulator's draw)."""
+    n = turn_order.shape[1]
+    for t in range(n):
+        turn_order[b, t] = t
+    rng_permute(rng[b], turn_order[b])
+
+
+@nb.njit(cache=True)
+def select_turns(pos, b, turn_order, next_turn, reach, active, active_count):
+    """Mark the next turns of world b that can act on one shared observation.
+
+    Taken greedily in schedule order while each module is more than ``reach`` cells (Chebyshev,
+    same layer) from every module taken before it, so no earlier move of the batch changes what
+    a later one sees: each acts exactly as it would at its own turn.
+    """
+    n = turn_order.shape[1]
+    for i in range(n):
+        active[b, i] = False
+    start = next_turn[b]
+    k = 0
+    while start + k < n:
+        i = turn_order[b, start + k]
+        free = True
+        for j in range(k):
+            o = turn_order[b, start + j]
+            if (
+                pos[b, o, 2] == pos[b, i, 2]
+                and abs(pos[b, o, 0] - pos[b, i, 0]) <= reach
+                and abs(pos[b, o, 1] - pos[b, i, 1]) <= reach
+            ):
+                free = False
+                break
+        if not free:
+            break
+        active[b, i] = True
+        k += 1
+    active_count[b] = k
+
+
+@nb.njit(cache=True)
+def turns_step(
+    cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
+    tmap, tx0, ty0, rx, ry, check_conn, turn_order, next_turn, active, active_count, reach,
+    illegal, before, round_ended,
+):  # fmt: skip
+    """The paper's schedule as an RL step: the active turns of each world act in schedule order;
+    a world whose round is complete closes it and draws the next order; the next active turns
+    are selected. Observation is left to the caller (the window may have to grow first)."""
+    n = pos.shape[1]
+    directions = np.zeros(n, dtype=np.int64)
+    new_states = np.full(n, -1, dtype=np.int64)
+    wpos = np.empty((1, n, 3), dtype=np.int64)
+    stack = np.empty(n, dtype=np.int64)
+    for b in range(pos.shape[0]):
+        before[b, 0] = stats[b, K.S_SUM_X]
+        before[b, 1] = stats[b, K.S_SKIPPED]
+        start = next_turn[b]
+        count = active_count[b]
+        masked_out = 0
+        for t in range(start, start + count):
+            i = turn_order[b, t]
+            a = actions[b, i]
+            d = a % NUM_ACTIONS
+            s = -1
+            if num_states > 1:
+                s = a // NUM_ACTIONS
+                if s == state[b, i]:
+                    s = -1
+            if (legal[b, i] >> d) & 1 == 0:
+                d = 0
+                masked_out += 1
+            directions[i] = d
+            new_states[i] = s
+        illegal[b] = masked_out
+        K.execute_in_order(
+            cells, pos, state, stats, x0, y0, b, turn_order[b, start : start + count], directions,
+            new_states, log, stats[b, K.S_ROUNDS] + 1,
+        )  # fmt: skip
+        for t in range(start, start + count):
+            i = turn_order[b, t]
+            directions[i] = 0
+            new_states[i] = -1
+        next_turn[b] = start + count
+        round_ended[b] = next_turn[b] >= n
+        if round_ended[b]:
+            K.end_of_round(
+                cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack
+            )
+            next_turn[b] = 0
+            begin_round(rng, b, turn_order)
+        select_turns(pos, b, turn_order, next_turn, reach, active, active_count)

@@ -1,0 +1,35 @@
+"""Policies by name or file: the one lookup the benchmark, the CLI and the scripts use."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from ca_env.policies.base import Policy, RandomLegalPolicy, StayPolicy
+from ca_env.policies.rulesets import RulePolicy
+
+
+def make_policy(spec: str) -> Policy:
+    """A policy from a name (``five``, ``eight``, ``twentytwo``, ``stay``, ``random``) or a
+    rule-file path. Learned checkpoints register further loaders in ``POLICY_LOADERS``."""
+    if spec == "stay":
+        return StayPolicy()
+    if spec == "random":
+        return RandomLegalPolicy()
+    for suffix, loader in POLICY_LOADERS.items():
+        if spec.endswith(suffix):
+            return loader(spec)
+    return RulePolicy(spec)
+
+
+#: file suffix -> loader, for policies stored in files other than ``.rules`` (checkpoints)
+POLICY_LOADERS: dict[str, Callable[[str], Policy]] = {}
+
+
+def _load_learned(path: str) -> Policy:
+    """Learned checkpoints (``train/``): imported on first use, torch is an optional extra."""
+    from ca_env.policies.learned import LearnedPolicy
+
+    return LearnedPolicy.load(path)
+
+
+POLICY_LOADERS[".zip"] = _load_learned
