@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from array import array
 from collections import deque
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,35 @@ SCHEDULERS = ("round-robin", "async")
 _CODE_INVARIANT = 0  # flat (translation-invariant) terrain: position forgotten
 _CODE_PAST = 1  # robot entirely east of the last terrain feature: position forgotten
 _IDLE = -1  # "rule" of a round-robin step that processes a module no rule fires for
+#: Largest frame (cells) accepted: frame cells must fit the compiled search's int16 fields.
+MAX_FRAME_CELLS = 2**15 - 1
+
+
+#: Ceiling of the default state bound, and the bytes a state costs the compiled search and the
+#: cycle analysis together (a generous figure: about 120 measured for the search, plus the SCC
+#: pass's per-edge arrays), from which the bound is derived when memory is short.
+DEFAULT_MAX_STATES = 50_000_000
+_BYTES_PER_STATE_BUDGET = 400
+
+
+def default_max_states() -> int:
+    """The state bound used when none is given: half the available memory, at most 50M.
+
+    Why: an unbounded search on a too-large robot would end in a MemoryError (or the OOM killer)
+    after minutes; a bound ends it with the verdict "unknown (bound reached)" instead.
+    """
+    avail = None
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    avail = int(line.split()[1]) * 1024
+                    break
+    except OSError:
+        pass
+    if avail is None:
+        return DEFAULT_MAX_STATES
+    return int(max(1_000_000, min(DEFAULT_MAX_STATES, avail // 2 // _BYTES_PER_STATE_BUDGET)))
 
 
 class VerifyError(ValueError):
@@ -71,18 +101,20 @@ class Exploration:
     shape: Shape
     terrain: Terrain
     scheduler: str
-    keys: list[int]  # state index -> packed key
-    parent: array  # state index -> BFS parent (-1 for the start)
-    via_cell: array  # frame bit of the acting module in the parent's frame
-    via_rule: array  # rule index fired, or _IDLE
-    edge_src: array
-    edge_dst: array
-    edge_dx: array  # x displacement of the move (sum of module x changes)
-    split_states: list[int]  # states reached in several pieces (not expanded)
-    deadlock_states: list[int]  # states where no rule applies (round boundaries for round-robin)
+    # The reference search fills these with Python lists and ``array``s, the compiled one with
+    # numpy arrays (and ``keys`` converts its packed rows to the reference's keys on access).
+    keys: Sequence[int]  # state index -> packed key
+    parent: Sequence[int]  # state index -> BFS parent (-1 for the start)
+    via_cell: Sequence[int]  # frame bit of the acting module in the parent's frame
+    via_rule: Sequence[int]  # rule index fired, or _IDLE
+    edge_src: Sequence[int]
+    edge_dst: Sequence[int]
+    edge_dx: Sequence[int]  # x displacement of the move (sum of module x changes)
+    split_states: Sequence[int]  # states reached in several pieces (not expanded), BFS order
+    deadlock_states: Sequence[int]  # states where no rule applies (round boundaries for round-robin)
     complete: bool  # False when max_states stopped the search
-    via_exact: array  # 1 when the BFS tree edge into the state is exact (see Explorer.successors)
-    edge_exact: array  # 1 for an exact edge, 0 for one of the over-approximated pair
+    via_exact: Sequence[int]  # 1 when the BFS tree edge into the state is exact (see Explorer.successors)
+    edge_exact: Sequence[int]  # 1 for an exact edge, 0 for one of the over-approximated pair
     seconds: float
     bytes_per_state: float
     expanded: int = 0
@@ -98,9 +130,9 @@ class Exploration:
 
     def path_to(self, state: int) -> list[int]:
         """State indices of the shortest path from the start to ``state`` (BFS tree)."""
-        path = [state]
+        path = [int(state)]
         while self.parent[path[-1]] >= 0:
-            path.append(self.parent[path[-1]])
+            path.append(int(self.parent[path[-1]]))
         return path[::-1]
 
 
@@ -128,6 +160,12 @@ class Explorer:
         top = max(terrain.y_top, 0)
         self.fh = top + n + ry + 3 - self.ylo
         self.fbits = self.fw * self.fh
+        if self.fbits > MAX_FRAME_CELLS:
+            raise VerifyError(
+                f"shape {shape} ({n} modules) is too large to verify exhaustively: its frame would have "
+                f"{self.fbits} cells, at most {MAX_FRAME_CELLS} (the reachable states grow about "
+                "tenfold per module column; 5x4 already has tens of millions)"
+            )
         self.frame_mask = (1 << self.fbits) - 1
         self.col_masks = self._column_masks()
         self._obstacles: dict[int, int] = {}
@@ -375,8 +413,31 @@ class Explorer:
                 yield self.pack(boards, new_proc, code), 0, low.bit_length() - 1, _IDLE, False, True
 
     # -- search ----------------------------------------------------------------------------
-    def explore(self, max_states: int | None = None) -> Exploration:
-        """Breadth-first search from the start; split states are recorded and not expanded."""
+    def explore(
+        self,
+        max_states: int | None = None,
+        reference: bool = False,
+        progress: Callable[[dict], None] | None = None,
+    ) -> Exploration:
+        """Breadth-first search from the start; split states are recorded and not expanded.
+
+        Compiled (``compiled.py``) unless ``reference`` asks for the slow Python search, which
+        gives the same states in the same order and is kept as the check on the compiled one.
+        ``progress`` (compiled only) is called about once a second with the counts so far.
+        """
+        if not reference:
+            from ca_env.verify.compiled import CompiledSpace, CompileUnsupported
+
+            try:
+                space = CompiledSpace(self)
+            except CompileUnsupported:
+                pass
+            else:
+                return space.explore(max_states, progress)
+        return self.explore_reference(max_states)
+
+    def explore_reference(self, max_states: int | None = None) -> Exploration:
+        """The Python search over big-int keys (slow, obviously correct: the reference)."""
         t0 = time.perf_counter()
         start = self.start_key()
         index: dict[int, int] = {start: 0}

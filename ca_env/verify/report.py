@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,7 +14,8 @@ from ca_env.core.world import Shape, parse_shape
 from ca_env.render import frame_ranges, render_ascii, render_rgb, save_gif
 from ca_env.rulelang import RuleSet, load_rules
 from ca_env.terrain import Terrain, parse_terrain
-from ca_env.verify.explore import _IDLE, Exploration, Explorer
+from ca_env.verify.compiled import bfs_depths
+from ca_env.verify.explore import _IDLE, Exploration, Explorer, default_max_states
 from ca_env.verify.graph import find_non_progress_cycle
 
 HOLDS = "holds"
@@ -114,43 +116,48 @@ def verify(
     terrain: str | Terrain = "flat",
     scheduler: str = "round-robin",
     max_states: int | None = None,
+    reference: bool = False,
+    progress: Callable[[dict], None] | None = None,
 ) -> VerifyResult:
-    """Explore every schedule and judge safety, deadlock freedom and progress separately."""
+    """Explore every schedule and judge safety, deadlock freedom and progress separately.
+
+    ``max_states=None`` means :func:`default_max_states` (a bound from the free memory), so a
+    too-large robot ends with ``unknown (bound reached)`` rather than a MemoryError.
+    ``reference`` runs the slow Python search instead of the compiled one (same results).
+    """
     rule_set = rules if isinstance(rules, RuleSet) else load_rules(rules)
     shp = parse_shape(shape) if not isinstance(shape, Shape) else shape
     ter = parse_terrain(terrain) if isinstance(terrain, str) else terrain
     explorer = Explorer(rule_set, shp, ter, scheduler)
+    if max_states is None:
+        max_states = default_max_states()
     t0 = time.perf_counter()
-    ex = explorer.explore(max_states)
+    ex = explorer.explore(max_states, reference=reference, progress=progress)
     depth = _depths(ex)
     cycle = find_non_progress_cycle(
-        ex.num_states,
-        np.frombuffer(ex.edge_src, np.int64),
-        np.frombuffer(ex.edge_dst, np.int64),
-        np.frombuffer(ex.edge_dx, np.int8),
-        depth,
+        ex.num_states, np.asarray(ex.edge_src), np.asarray(ex.edge_dst), np.asarray(ex.edge_dx), depth
     )
     seconds = time.perf_counter() - t0
     undecided = UNKNOWN_BOUND if not ex.complete else None
-    exact_tree = np.frombuffer(ex.via_exact, np.int8)
-    exact_edge = np.frombuffer(ex.edge_exact, np.int8)
+    exact_tree = np.asarray(ex.via_exact, np.int8)
+    exact_edge = np.asarray(ex.edge_exact, np.int8)
     inexact: set[str] = set()
     traces: dict[str, Trace] = {}
     verdicts: dict[str, str] = {}
-    if ex.split_states:
-        bad = min(ex.split_states, key=lambda s: depth[s])
+    if len(ex.split_states):
+        bad = _nearest(ex.split_states, depth)
         traces["safety"] = _trace(explorer, ex, ex.path_to(bad), [], "safety", "the robot splits")
         if not exact_tree[ex.path_to(bad)].all():
             inexact.add("safety")
-    if ex.deadlock_states:
-        bad = min(ex.deadlock_states, key=lambda s: depth[s])
+    if len(ex.deadlock_states):
+        bad = _nearest(ex.deadlock_states, depth)
         what = "a whole round in which no rule fires" if explorer.round_robin else "no rule applies anywhere"
         traces["deadlock_free"] = _trace(explorer, ex, ex.path_to(bad), [], "deadlock_free", what)
         if not exact_tree[ex.path_to(bad)].all():
             inexact.add("deadlock_free")
     if cycle is not None:
-        src = np.frombuffer(ex.edge_src, np.int64)
-        total = int(np.frombuffer(ex.edge_dx, np.int8)[cycle].sum())
+        src = np.asarray(ex.edge_src)
+        total = int(np.asarray(ex.edge_dx, np.int64)[cycle].sum())
         head = int(src[cycle[0]])
         if not (exact_tree[ex.path_to(head)].all() and exact_edge[cycle].all()):
             inexact.add("progress")
@@ -187,11 +194,13 @@ def verify(
 
 def _depths(ex: Exploration) -> np.ndarray:
     """BFS depth of every state (parents come before children in BFS order)."""
-    parent = np.frombuffer(ex.parent, np.int64)
-    depth = np.zeros(len(parent), np.int64)
-    for i in range(1, len(parent)):  # BFS order: the parent's depth is already known
-        depth[i] = depth[parent[i]] + 1
-    return depth
+    return bfs_depths(np.asarray(ex.parent))
+
+
+def _nearest(candidates, depth: np.ndarray) -> int:
+    """The first (in BFS order) of the candidate states nearest the start."""
+    cand = np.asarray(candidates, np.int64)
+    return int(cand[np.argmin(depth[cand])])
 
 
 def _transition(explorer: Explorer, key_from: int, key_to: int) -> tuple[int, int]:
@@ -212,8 +221,8 @@ def _trace(
     states = np.full(n, explorer.rules.initial_state, np.uint8)
     start_pos, start_states = pos.copy(), states.copy()
     pairs = [(path[i], path[i + 1]) for i in range(len(path) - 1)]
-    dst = np.frombuffer(ex.edge_dst, np.int64)
-    src = np.frombuffer(ex.edge_src, np.int64)
+    dst = np.asarray(ex.edge_dst)
+    src = np.asarray(ex.edge_src)
     pairs += [(int(src[e]), int(dst[e])) for e in cycle_edges]
     steps: list[Step] = []
     for u, v in pairs:

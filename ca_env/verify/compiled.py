@@ -1,0 +1,659 @@
+"""Compiled breadth-first search: the successor function of ``explore.py`` in numba.
+
+Same model, same successor order, so the same state numbering, edges, verdicts and shortest
+counterexamples as :meth:`Explorer.explore_reference` (the slow, obviously-correct Python
+version, kept as the reference and cross-checked in the tests).
+
+A state is a fixed row of ``uint64`` words instead of a big Python int: its modules sorted by
+frame cell, each packed as ``cell | state << cell_bits | processed << (cell_bits + state_bits)``
+(a few modules per word, fields never straddle a word), plus one word for the terrain-offset
+code when the terrain is not flat. A 5x4 robot of the 5-rule set is 4 words (32 bytes). The
+visited set is an open-addressing hash table of ``int32`` state indices over those rows; parents,
+actions and flags are per-state arrays and edges are ``int32``/``int8`` arrays in BFS order.
+The search runs in chunks so Python can grow the arrays and print progress between them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import TYPE_CHECKING
+
+import numba as nb
+import numpy as np
+
+from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE
+
+if TYPE_CHECKING:
+    from ca_env.verify.explore import Exploration, Explorer
+
+# Status codes of one chunk of the search.
+_DONE, _GROW, _BOUND, _PAUSE = 0, 1, 2, 3
+
+# Indices into the integer parameter vector handed to the kernel.
+(
+    P_W,
+    P_N,
+    P_FBW,
+    P_CELL_BITS,
+    P_STATE_BITS,
+    P_RR,
+    P_FW,
+    P_FBITS,
+    P_PAD,
+    P_INVARIANT,
+    P_EAST,
+    P_RX,
+    P_FX_LO,
+    P_N_FX,
+    P_CODE_WORD,
+    P_PER_WORD,
+    P_LIMIT,
+    P_SIZE,
+) = range(18)
+
+_U1 = np.uint64(1)
+_HASH_C1 = np.uint64(0xFF51AFD7ED558CCD)
+_HASH_C2 = np.uint64(0xC4CEB9FE1A85EC53)
+_HASH_SEED = np.uint64(0x9E3779B97F4A7C15)
+
+
+class CompileUnsupported(Exception):
+    """The rule set uses something the compiled path does not model; use the reference."""
+
+
+@nb.njit(cache=True, inline="always")
+def _hash_row(row, w):
+    h = _HASH_SEED
+    for j in range(w):
+        h ^= row[j]
+        h *= _HASH_C1
+        h ^= h >> np.uint64(33)
+    h *= _HASH_C2
+    h ^= h >> np.uint64(29)
+    return h
+
+
+@nb.njit(cache=True)
+def _find(states, table, row, w):
+    """(index of the state equal to row or -1, slot where it is or would go)."""
+    mask = np.uint64(table.shape[0] - 1)
+    slot = np.int64(_hash_row(row, w) & mask)
+    while True:
+        idx = table[slot]
+        if idx < 0:
+            return -1, slot
+        same = True
+        for j in range(w):
+            if states[idx, j] != row[j]:
+                same = False
+                break
+        if same:
+            return idx, slot
+        slot = (slot + 1) & (table.shape[0] - 1)
+
+
+@nb.njit(cache=True)
+def _rehash(states, n_states, size):
+    """A fresh table of ``size`` slots (a power of two) holding states 0 .. n_states - 1."""
+    table = np.full(size, -1, np.int32)
+    w = states.shape[1]
+    mask = np.uint64(size - 1)
+    for i in range(n_states):
+        slot = np.int64(_hash_row(states[i], w) & mask)
+        while table[slot] >= 0:
+            slot = (slot + 1) & (size - 1)
+        table[slot] = i
+    return table
+
+
+@nb.njit(cache=True)
+def bfs_depths(parent):
+    """BFS depth of every state (a parent always has a smaller index than its child)."""
+    n = parent.shape[0]
+    depth = np.zeros(n, np.int64)
+    for i in range(1, n):
+        depth[i] = depth[parent[i]] + 1
+    return depth
+
+
+@nb.njit(cache=True, inline="always")
+def _offset_code(fx0, prm):
+    if prm[P_INVARIANT]:
+        return 0
+    if fx0 + prm[P_PAD] - prm[P_RX] >= prm[P_EAST]:
+        return 1
+    return 2 + (2 * fx0 if fx0 >= 0 else -2 * fx0 - 1)
+
+
+@nb.njit(cache=True, inline="always")
+def _fx0_of_code(code, prm):
+    if code == 0:
+        return 0
+    if code == 1:
+        return prm[P_EAST] + prm[P_RX] - prm[P_PAD]
+    z = code - 2
+    return z // 2 if z % 2 == 0 else -(z + 1) // 2
+
+
+@nb.njit(cache=True, inline="always")
+def _encode(cells, sts, prs, code, row, prm):
+    w = prm[P_W]
+    for j in range(w):
+        row[j] = np.uint64(0)
+    per = prm[P_PER_WORD]
+    fbw = prm[P_FBW]
+    cb = prm[P_CELL_BITS]
+    sb = prm[P_STATE_BITS]
+    for i in range(prm[P_N]):
+        f = np.uint64(cells[i]) | (np.uint64(sts[i]) << np.uint64(cb)) | (np.uint64(prs[i]) << np.uint64(cb + sb))
+        row[i // per] |= f << np.uint64((i % per) * fbw)
+    if prm[P_CODE_WORD]:
+        row[w - 1] = np.uint64(code)
+
+
+@nb.njit(cache=True, inline="always")
+def _decode(row, cells, sts, prs, prm):
+    per = prm[P_PER_WORD]
+    fbw = prm[P_FBW]
+    cb = prm[P_CELL_BITS]
+    sb = prm[P_STATE_BITS]
+    fmask = (_U1 << np.uint64(fbw)) - _U1
+    cmask = (_U1 << np.uint64(cb)) - _U1
+    smask = (_U1 << np.uint64(sb)) - _U1
+    for i in range(prm[P_N]):
+        f = (row[i // per] >> np.uint64((i % per) * fbw)) & fmask
+        cells[i] = np.int64(f & cmask)
+        sts[i] = np.int64((f >> np.uint64(cb)) & smask)
+        prs[i] = np.int64((f >> np.uint64(cb + sb)) & _U1)
+    if prm[P_CODE_WORD]:
+        return np.int64(row[prm[P_W] - 1])
+    return 0
+
+
+@nb.njit(cache=True)
+def _connected(grid, cells, n, fw, fbits, seen, stamp, stack):
+    """Whether the modules (grid values >= MODULE) are one face-connected piece."""
+    sp = 0
+    stack[0] = cells[0]
+    seen[cells[0]] = stamp
+    sp = 1
+    count = 0
+    while sp > 0:
+        sp -= 1
+        q = stack[sp]
+        count += 1
+        for d in range(4):
+            if d == 0:
+                r = q + 1
+            elif d == 1:
+                r = q - 1
+            elif d == 2:
+                r = q + fw
+            else:
+                r = q - fw
+            if 0 <= r < fbits and grid[r] >= MODULE and seen[r] != stamp:
+                seen[r] = stamp
+                stack[sp] = r
+                sp += 1
+    return count == n
+
+
+@nb.njit(cache=True)
+def _search(
+    prm,
+    ctr,
+    budget,
+    states,
+    table,
+    parent,
+    via_cell,
+    via_rule,
+    via_exact,
+    flags,
+    edge_src,
+    edge_dst,
+    edge_dx,
+    edge_exact,
+    test_start,
+    test_off,
+    test_mask,
+    rule_off,
+    rule_dx,
+    rule_moves,
+    rule_set,
+    bases,
+):
+    """Expand states from ctr[2] in index order (split states are skipped) until done or paused.
+
+    ctr: [n_states, n_edges, head, expanded, stamp]. flags: bit 0 split, bit 1 deadlock.
+    Returns _DONE, _GROW (arrays too small for one more expansion), _BOUND or _PAUSE.
+    """
+    n = prm[P_N]
+    w = prm[P_W]
+    fw = prm[P_FW]
+    fbits = prm[P_FBITS]
+    pad = prm[P_PAD]
+    rr = prm[P_RR] != 0
+    limit = prm[P_LIMIT]
+    n_rules = rule_off.shape[0]
+    max_new = 3 * n
+    cells = np.empty(n, np.int64)
+    sts = np.empty(n, np.int64)
+    prs = np.empty(n, np.int64)
+    nc = np.empty(n, np.int64)
+    ns = np.empty(n, np.int64)
+    npr = np.empty(n, np.int64)
+    fire = np.empty(n, np.int64)
+    row = np.empty(w, np.uint64)
+    grid = np.empty(fbits, np.uint8)
+    seen = np.zeros(fbits, np.int64)
+    stack = np.empty(n + 1, np.int64)
+    stamp = ctr[4]
+    done_budget = 0
+    while ctr[2] < ctr[0]:
+        u = ctr[2]
+        if flags[u] & 1:
+            ctr[2] += 1
+            continue
+        if (
+            ctr[0] + max_new > states.shape[0]
+            or ctr[1] + max_new > edge_dst.shape[0]
+            or 2 * (ctr[0] + max_new) > table.shape[0]
+        ):
+            ctr[4] = stamp
+            return _GROW
+        if done_budget >= budget:
+            ctr[4] = stamp
+            return _PAUSE
+        done_budget += 1
+        ctr[3] += 1
+        code = _decode(states[u], cells, sts, prs, prm)
+        fx0 = _fx0_of_code(code, prm)
+        b = 0
+        if not prm[P_INVARIANT]:
+            b = min(max(fx0 - prm[P_FX_LO], 0), prm[P_N_FX] - 1)
+        for q in range(fbits):
+            grid[q] = bases[b, q]
+        for i in range(n):
+            grid[cells[i]] = MODULE + sts[i]
+        matched = False
+        any_proc = False
+        for i in range(n):
+            if prs[i]:
+                any_proc = True
+            fire[i] = -1
+            c = cells[i]
+            for k in range(n_rules):
+                ok = True
+                for j in range(test_start[k], test_start[k + 1]):
+                    q = c + test_off[j]
+                    if q < 0 or q >= fbits or not ((test_mask[j] >> np.uint64(grid[q])) & _U1):
+                        ok = False
+                        break
+                if ok:
+                    fire[i] = k
+                    matched = True
+                    break
+        if rr and not any_proc and not matched:
+            flags[u] |= 2  # a whole round in which no rule fires
+            ctr[2] += 1
+            continue
+        any_succ = False
+        for k in range(n_rules):
+            for i in range(n):
+                if fire[i] != k or (rr and prs[i]):
+                    continue
+                moves = rule_moves[k] != 0
+                dest = cells[i] + rule_off[k]
+                for m in range(n):
+                    nc[m] = cells[m]
+                    ns[m] = sts[m]
+                    npr[m] = prs[m] if rr else 0
+                nc[i] = dest
+                if rule_set[k] >= 0:
+                    ns[i] = rule_set[k]
+                split = False
+                shift = 0
+                if moves:
+                    grid[cells[i]] = bases[b, cells[i]]
+                    grid[dest] = MODULE
+                    stamp += 1
+                    split = not _connected(grid, nc, n, fw, fbits, seen, stamp, stack)
+                    grid[dest] = bases[b, dest]
+                    grid[cells[i]] = MODULE + sts[i]
+                    mincol = fbits
+                    for m in range(n):
+                        col = nc[m] % fw
+                        if col < mincol:
+                            mincol = col
+                    shift = mincol - pad
+                if rr:
+                    npr[i] = 1
+                    full = True
+                    for m in range(n):
+                        if npr[m] == 0:
+                            full = False
+                            break
+                    if full:
+                        for m in range(n):
+                            npr[m] = 0
+                # keep the modules sorted by cell: move entry i to its place
+                j = i
+                while j > 0 and nc[j - 1] > nc[j]:
+                    nc[j - 1], nc[j] = nc[j], nc[j - 1]
+                    ns[j - 1], ns[j] = ns[j], ns[j - 1]
+                    npr[j - 1], npr[j] = npr[j], npr[j - 1]
+                    j -= 1
+                while j < n - 1 and nc[j + 1] < nc[j]:
+                    nc[j + 1], nc[j] = nc[j], nc[j + 1]
+                    ns[j + 1], ns[j] = ns[j], ns[j + 1]
+                    npr[j + 1], npr[j] = npr[j], npr[j + 1]
+                    j += 1
+                if shift != 0:
+                    for m in range(n):
+                        nc[m] -= shift
+                new_code = _offset_code(fx0 + shift, prm)
+                n_emit = 1
+                exact = 1
+                if code == 1 and new_code != 1:
+                    n_emit = 2  # see Explorer.successors: both successors, marked inexact
+                    exact = 0
+                for e in range(n_emit):
+                    _encode(nc, ns, npr, new_code if e == 0 else 1, row, prm)
+                    any_succ = True
+                    v, slot = _find(states, table, row, w)
+                    if v < 0:
+                        if ctr[0] >= limit:
+                            ctr[4] = stamp
+                            return _BOUND
+                        v = ctr[0]
+                        ctr[0] += 1
+                        for t in range(w):
+                            states[v, t] = row[t]
+                        table[slot] = v
+                        parent[v] = u
+                        via_cell[v] = cells[i]
+                        via_rule[v] = k
+                        via_exact[v] = exact
+                        flags[v] = 1 if split else 0
+                    ed = ctr[1]
+                    edge_src[ed] = u
+                    edge_dst[ed] = v
+                    edge_dx[ed] = rule_dx[k]
+                    edge_exact[ed] = exact
+                    ctr[1] += 1
+        if rr:
+            for i in range(n):
+                if prs[i] or fire[i] >= 0:
+                    continue
+                for m in range(n):
+                    npr[m] = prs[m]
+                npr[i] = 1
+                full = True
+                for m in range(n):
+                    if npr[m] == 0:
+                        full = False
+                        break
+                if full:
+                    for m in range(n):
+                        npr[m] = 0
+                _encode(cells, sts, npr, code, row, prm)
+                any_succ = True
+                v, slot = _find(states, table, row, w)
+                if v < 0:
+                    if ctr[0] >= limit:
+                        ctr[4] = stamp
+                        return _BOUND
+                    v = ctr[0]
+                    ctr[0] += 1
+                    for t in range(w):
+                        states[v, t] = row[t]
+                    table[slot] = v
+                    parent[v] = u
+                    via_cell[v] = cells[i]
+                    via_rule[v] = -1
+                    via_exact[v] = 1
+                    flags[v] = 0
+                ed = ctr[1]
+                edge_src[ed] = u
+                edge_dst[ed] = v
+                edge_dx[ed] = 0
+                edge_exact[ed] = 1
+                ctr[1] += 1
+        if not any_succ:
+            flags[u] |= 2
+        ctr[2] += 1
+    ctr[4] = stamp
+    return _DONE
+
+
+class CompiledSpace:
+    """Packing and kernel inputs for one :class:`Explorer` (same frame, codes and rule order)."""
+
+    def __init__(self, explorer: Explorer) -> None:
+        ex = explorer
+        rules = ex.rules
+        self.explorer = ex
+        n = ex.n_modules
+        cell_bits = max(1, int(ex.fbits - 1).bit_length())
+        state_bits = int(ex.n_states - 1).bit_length()
+        fbw = cell_bits + state_bits + (1 if ex.round_robin else 0)
+        per = 64 // fbw
+        code_word = 0 if ex.zones.invariant else 1
+        self.n_words = -(-n // per) + code_word
+        self.fbw, self.cell_bits, self.state_bits, self.per = fbw, cell_bits, state_bits, per
+        # Rules: flattened tests (frame-bit offset, allowed-category bit mask), first match wins.
+        starts, offs, masks = [0], [], []
+        n_cats = rules.num_categories
+        if n_cats > 64:
+            raise CompileUnsupported("more than 64 cell categories")
+        for tests_k, rule in zip(ex.rule_tests, rules.rules, strict=True):
+            for (dx, dy), allowed in sorted(rule.cells.items()):
+                if len(allowed) == n_cats:
+                    continue
+                offs.append(dy * ex.fw + dx)
+                masks.append(sum(1 << c for c in allowed))
+            starts.append(len(offs))
+            assert starts[-1] - starts[-2] == len(tests_k)
+            if rule.move != 0:
+                dx, dy = (int(v) for v in DIRECTIONS[rule.move])
+                if rule.cells.get((dx, dy)) != frozenset({EMPTY}):
+                    raise CompileUnsupported(f"rule {rule.name} moves into a cell not tested empty")
+        self.test_start = np.array(starts, np.int64)
+        self.test_off = np.array(offs, np.int64)
+        self.test_mask = np.array(masks, np.uint64)
+        self.rule_off = np.array([m[0] for m in ex.rule_moves], np.int64)
+        self.rule_dx = np.array([m[1] for m in ex.rule_moves], np.int8)
+        self.rule_moves = np.array([m[2] for m in ex.rule_moves], np.int8)
+        self.rule_set = np.array([m[3] for m in ex.rule_moves], np.int64)
+        # Obstacle grids, one per frame position that can differ (the map's edge columns repeat).
+        if ex.zones.invariant:
+            fx_lo, fx_range = 0, [0]
+        else:
+            fx_lo = ex.terrain.x_min - ex.fw
+            fx_range = list(range(fx_lo, ex.terrain.x_min + ex.terrain.width + 1))
+        bases = np.zeros((len(fx_range), ex.fbits), np.uint8)
+        for r, fx0 in enumerate(fx_range):
+            board = ex.obstacle_board(fx0)
+            bits = np.frombuffer(board.to_bytes(-(-ex.fbits // 8) + 1, "little"), np.uint8)
+            solid = np.unpackbits(bits, bitorder="little")[: ex.fbits].astype(bool)
+            bases[r, solid] = 1  # OBSTACLE
+        self.bases = bases
+        self.prm = np.zeros(18, np.int64)
+        p = self.prm
+        p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = self.n_words, n, fbw, cell_bits, state_bits
+        p[P_RR], p[P_FW], p[P_FBITS], p[P_PAD] = int(ex.round_robin), ex.fw, ex.fbits, ex.pad
+        p[P_INVARIANT], p[P_EAST], p[P_RX] = int(ex.zones.invariant), ex.zones.east, ex.rx
+        p[P_FX_LO], p[P_N_FX], p[P_CODE_WORD], p[P_PER_WORD] = fx_lo, len(fx_range), code_word, per
+
+    @property
+    def key_bytes(self) -> int:
+        """Bytes of one packed state."""
+        return 8 * self.n_words
+
+    # -- conversion to and from the reference's Python-int keys ------------------------------
+    def row_of_key(self, key: int) -> np.ndarray:
+        boards, proc, code = self.explorer.unpack(key)
+        items = []
+        for s, board in enumerate(boards):
+            bb = board
+            while bb:
+                low = bb & -bb
+                items.append((low.bit_length() - 1, s, 1 if proc & low else 0))
+                bb ^= low
+        items.sort()
+        cells = np.array([c for c, _, _ in items], np.int64)
+        sts = np.array([s for _, s, _ in items], np.int64)
+        prs = np.array([q for _, _, q in items], np.int64)
+        row = np.zeros(self.n_words, np.uint64)
+        _encode(cells, sts, prs, code, row, self.prm)
+        return row
+
+    def key_of_row(self, row: np.ndarray) -> int:
+        n = self.explorer.n_modules
+        cells, sts, prs = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+        code = _decode(np.asarray(row, np.uint64), cells, sts, prs, self.prm)
+        boards = [0] * self.explorer.n_states
+        proc = 0
+        for c, s, q in zip(cells.tolist(), sts.tolist(), prs.tolist(), strict=True):
+            boards[s] |= 1 << c
+            if q:
+                proc |= 1 << c
+        return self.explorer.pack(boards, proc, int(code))
+
+    # -- search ------------------------------------------------------------------------------
+    def explore(
+        self, max_states: int | None = None, progress: Callable[[dict], None] | None = None
+    ) -> Exploration:
+        """Breadth-first search from the start, compiled; split states are not expanded."""
+        from ca_env.verify.explore import Exploration
+
+        t0 = time.perf_counter()
+        n = self.explorer.n_modules
+        w = self.n_words
+        limit = max_states if max_states is not None else 2**31 - 1
+        limit = min(limit, 2**31 - 1)
+        self.prm[P_LIMIT] = limit
+        cap = min(limit, 1 << 12) + 3 * n
+        ecap = 4 * cap
+        states = np.zeros((cap, w), np.uint64)
+        table = np.full(_pow2(4 * cap), -1, np.int32)
+        parent = np.empty(cap, np.int32)
+        via_cell = np.empty(cap, np.int16)  # frame cells < 2**15 (Explorer checks)
+        via_rule = np.empty(cap, np.int8)
+        via_exact = np.empty(cap, np.int8)
+        flags = np.zeros(cap, np.uint8)
+        edge_src = np.empty(ecap, np.int32)
+        edge_dst = np.empty(ecap, np.int32)
+        edge_dx = np.empty(ecap, np.int8)
+        edge_exact = np.empty(ecap, np.int8)
+        start = self.row_of_key(self.explorer.start_key())
+        states[0] = start
+        table = _rehash(states, 1, table.shape[0])
+        parent[0], via_cell[0], via_rule[0], via_exact[0], flags[0] = -1, -1, -1, 1, 0
+        ctr = np.array([1, 0, 0, 0, 0], np.int64)
+        complete = True
+        budget = 1 << 16
+        last = t0
+        while True:
+            status = _search(
+                self.prm, ctr, budget, states, table, parent, via_cell, via_rule, via_exact, flags,
+                edge_src, edge_dst, edge_dx, edge_exact, self.test_start, self.test_off,
+                self.test_mask, self.rule_off, self.rule_dx, self.rule_moves, self.rule_set, self.bases,
+            )  # fmt: skip
+            if status == _DONE:
+                break
+            if status == _BOUND:
+                complete = False
+                break
+            if status == _GROW:
+                ns, ne = int(ctr[0]), int(ctr[1])
+                if ns + 3 * n > states.shape[0]:
+                    new_cap = min(2 * states.shape[0], max(limit + 3 * n, states.shape[0] + 1))
+                    new_cap = max(new_cap, ns + 3 * n)
+                    states = _grown(states, new_cap, ns)
+                    parent, via_cell, via_rule, via_exact, flags = (
+                        _grown(a, new_cap, ns) for a in (parent, via_cell, via_rule, via_exact, flags)
+                    )
+                if ne + 3 * n > edge_dst.shape[0]:
+                    new_e = 2 * edge_dst.shape[0]
+                    edge_src, edge_dst, edge_dx, edge_exact = (
+                        _grown(a, new_e, ne) for a in (edge_src, edge_dst, edge_dx, edge_exact)
+                    )
+                if 2 * (ns + 3 * n) > table.shape[0]:
+                    table = None  # free before the bigger one is built
+                    table = _rehash(states, ns, _pow2(4 * (ns + 3 * n)))
+            now = time.perf_counter()
+            if progress is not None and now - last >= 1.0:
+                last = now
+                progress(
+                    {
+                        "states": int(ctr[0]),
+                        "transitions": int(ctr[1]),
+                        "frontier": int(ctr[0] - ctr[2]),
+                        "seconds": now - t0,
+                    }
+                )
+        ns, ne = int(ctr[0]), int(ctr[1])
+        held = sum(
+            a.nbytes
+            for a in (states, table, parent, via_cell, via_rule, via_exact, flags)
+            + (edge_src, edge_dst, edge_dx, edge_exact)
+        )
+        # Bytes per state: what the arrays hold per stored state and edge (their spare capacity
+        # is not counted, the hash table is, at its actual size).
+        used = ns * (8 * w + 4 + 2 + 1 + 1 + 1) + ne * (4 + 4 + 1 + 1) + table.nbytes
+        flags = flags[:ns]
+        seconds = time.perf_counter() - t0
+        return Exploration(
+            rules=self.explorer.rules,
+            shape=self.explorer.shape,
+            terrain=self.explorer.terrain,
+            scheduler=self.explorer.scheduler,
+            keys=KeyView(self, states[:ns]),
+            parent=parent[:ns],
+            via_cell=via_cell[:ns],
+            via_rule=via_rule[:ns],
+            edge_src=edge_src[:ne],
+            edge_dst=edge_dst[:ne],
+            edge_dx=edge_dx[:ne],
+            split_states=np.nonzero(flags & 1)[0],
+            deadlock_states=np.nonzero(flags & 2)[0],
+            complete=complete,
+            via_exact=via_exact[:ns],
+            edge_exact=edge_exact[:ne],
+            seconds=seconds,
+            bytes_per_state=used / max(1, ns),
+            expanded=int(ctr[3]),
+            info={"key_bytes": self.key_bytes, "held_bytes": held},
+        )
+
+
+class KeyView(Sequence):
+    """The packed rows seen as the reference's Python-int keys (converted on access)."""
+
+    def __init__(self, space: CompiledSpace, rows: np.ndarray) -> None:
+        self.space, self.rows = space, rows
+
+    def __len__(self) -> int:
+        return self.rows.shape[0]
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self.space.key_of_row(r) for r in self.rows[i]]
+        return self.space.key_of_row(self.rows[int(i)])
+
+    def __iter__(self) -> Iterator[int]:
+        for r in self.rows:
+            yield self.space.key_of_row(r)
+
+
+def _pow2(x: int) -> int:
+    return 1 << max(4, int(x - 1).bit_length())
+
+
+def _grown(a: np.ndarray, cap: int, used: int) -> np.ndarray:
+    out = np.zeros((cap, *a.shape[1:]), a.dtype) if a.ndim > 1 else np.empty(cap, a.dtype)
+    out[:used] = a[:used]
+    return out
