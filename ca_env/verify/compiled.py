@@ -137,46 +137,67 @@ def _fx0_of_code(code, prm):
 
 
 @nb.njit(cache=True, inline="always")
-def _encode(cells, sts, prs, code, row, prm):
+def _encode(fld, code, row, prm):
+    """Pack the module fields (sorted by cell) and the offset code into one row."""
     w = prm[P_W]
     for j in range(w):
         row[j] = np.uint64(0)
     per = prm[P_PER_WORD]
-    fbw = prm[P_FBW]
-    cb = prm[P_CELL_BITS]
-    sb = prm[P_STATE_BITS]
+    fbw = np.uint64(prm[P_FBW])
+    wi = 0
+    k = 0
+    sh = np.uint64(0)
     for i in range(prm[P_N]):
-        f = np.uint64(cells[i]) | (np.uint64(sts[i]) << np.uint64(cb)) | (np.uint64(prs[i]) << np.uint64(cb + sb))
-        row[i // per] |= f << np.uint64((i % per) * fbw)
+        row[wi] |= np.uint64(fld[i]) << sh
+        k += 1
+        sh += fbw
+        if k == per:
+            wi += 1
+            k = 0
+            sh = np.uint64(0)
     if prm[P_CODE_WORD]:
         row[w - 1] = np.uint64(code)
 
 
 @nb.njit(cache=True, inline="always")
-def _decode(row, cells, sts, prs, prm):
+def _decode(row, fld, prm):
+    """Module fields ``cell << (state_bits + p) | state << p | processed`` of a row; its code."""
     per = prm[P_PER_WORD]
-    fbw = prm[P_FBW]
-    cb = prm[P_CELL_BITS]
-    sb = prm[P_STATE_BITS]
-    fmask = (_U1 << np.uint64(fbw)) - _U1
-    cmask = (_U1 << np.uint64(cb)) - _U1
-    smask = (_U1 << np.uint64(sb)) - _U1
+    fbw = np.uint64(prm[P_FBW])
+    fmask = (_U1 << fbw) - _U1
+    wi = 0
+    k = 0
+    sh = np.uint64(0)
     for i in range(prm[P_N]):
-        f = (row[i // per] >> np.uint64((i % per) * fbw)) & fmask
-        cells[i] = np.int64(f & cmask)
-        sts[i] = np.int64((f >> np.uint64(cb)) & smask)
-        prs[i] = np.int64((f >> np.uint64(cb + sb)) & _U1)
+        fld[i] = np.int64((row[wi] >> sh) & fmask)
+        k += 1
+        sh += fbw
+        if k == per:
+            wi += 1
+            k = 0
+            sh = np.uint64(0)
     if prm[P_CODE_WORD]:
         return np.int64(row[prm[P_W] - 1])
     return 0
 
 
 @nb.njit(cache=True)
-def _connected(grid, cells, n, fw, fbits, seen, stamp, stack):
+def _rows_to_modules(row, prm):
+    """(cells, states, processed, code) of one row, for conversions outside the search."""
+    n = prm[P_N]
+    fld = np.empty(n, np.int64)
+    code = _decode(row, fld, prm)
+    pb = prm[P_RR]
+    cs = prm[P_STATE_BITS] + pb
+    return fld >> cs, (fld >> pb) & ((1 << prm[P_STATE_BITS]) - 1), fld & pb, code
+
+
+@nb.njit(cache=True)
+def _connected(grid, start, n, fw, fbits, seen, stamp, stack):
     """Whether the modules (grid values >= MODULE) are one face-connected piece."""
     sp = 0
-    stack[0] = cells[0]
-    seen[cells[0]] = stamp
+    stack[0] = start
+    seen[start] = stamp
     sp = 1
     count = 0
     while sp > 0:
@@ -197,6 +218,48 @@ def _connected(grid, cells, n, fw, fbits, seen, stamp, stack):
                 stack[sp] = r
                 sp += 1
     return count == n
+
+
+@nb.njit(cache=True, inline="always")
+def _locally_connected(grid, c_old, dest, ring, fbits):
+    """Sufficient test that a connected robot stays connected when c_old's module moves to dest.
+
+    The modules 4-adjacent to c_old (after the move, dest included) all lie in one run of
+    occupied cells of c_old's 8-ring (consecutive ring cells are 4-adjacent), so every piece
+    that touched c_old is still joined through the ring. False means "flood-fill to decide".
+    """
+    occ = 0
+    need = 0
+    for r in range(8):
+        q = c_old + ring[r]
+        if 0 <= q < fbits and grid[q] >= MODULE:
+            occ |= 1 << r
+            if r % 2 == 0 or q == dest:
+                need |= 1 << r
+    found_dest = False
+    for r in range(8):
+        if c_old + ring[r] == dest:
+            found_dest = True
+    if not found_dest:
+        return False
+    if occ == 255:
+        return True
+    start = 0
+    while occ & (1 << start):
+        start += 1
+    run = 0
+    need_run = -1
+    for t in range(1, 9):
+        r = (start + t) % 8
+        if occ & (1 << r):
+            if not occ & (1 << ((r + 7) % 8)):
+                run += 1
+            if need & (1 << r):
+                if need_run < 0:
+                    need_run = run
+                elif need_run != run:
+                    return False
+    return True
 
 
 @nb.njit(cache=True)
@@ -235,22 +298,25 @@ def _search(
     fbits = prm[P_FBITS]
     pad = prm[P_PAD]
     rr = prm[P_RR] != 0
+    pb = prm[P_RR]  # bits of the processed flag in a field (0 for async)
+    cs = prm[P_STATE_BITS] + pb  # where the cell sits in a field
+    smask = (1 << prm[P_STATE_BITS]) - 1
     limit = prm[P_LIMIT]
     n_rules = rule_off.shape[0]
     max_new = 3 * n
+    fld = np.empty(n, np.int64)
     cells = np.empty(n, np.int64)
     sts = np.empty(n, np.int64)
-    prs = np.empty(n, np.int64)
-    nc = np.empty(n, np.int64)
-    ns = np.empty(n, np.int64)
-    npr = np.empty(n, np.int64)
+    nf = np.empty(n, np.int64)
     fire = np.empty(n, np.int64)
+    cols = np.empty(n, np.int64)
     row = np.empty(w, np.uint64)
     grid = np.empty(fbits, np.uint8)
     seen = np.zeros(fbits, np.int64)
     stack = np.empty(n + 1, np.int64)
     stamp = ctr[4]
     done_budget = 0
+    ring = np.array([fw, fw + 1, 1, 1 - fw, -fw, -fw - 1, -1, fw - 1], np.int64)  # N NE E SE S SW W NW
     while ctr[2] < ctr[0]:
         u = ctr[2]
         if flags[u] & 1:
@@ -268,20 +334,34 @@ def _search(
             return _PAUSE
         done_budget += 1
         ctr[3] += 1
-        code = _decode(states[u], cells, sts, prs, prm)
+        code = _decode(states[u], fld, prm)
         fx0 = _fx0_of_code(code, prm)
         b = 0
         if not prm[P_INVARIANT]:
             b = min(max(fx0 - prm[P_FX_LO], 0), prm[P_N_FX] - 1)
-        for q in range(fbits):
-            grid[q] = bases[b, q]
+        grid[:] = bases[b]
+        min1 = fbits  # smallest module column, how many modules have it, next smallest column
+        cnt1 = 0
+        min2 = fbits
+        n_proc = 0
         for i in range(n):
-            grid[cells[i]] = MODULE + sts[i]
+            c = fld[i] >> cs
+            cells[i] = c
+            sts[i] = (fld[i] >> pb) & smask
+            n_proc += fld[i] & pb
+            grid[c] = MODULE + sts[i]
+            col = c % fw
+            cols[i] = col
+            if col < min1:
+                min2 = min1
+                min1 = col
+                cnt1 = 1
+            elif col == min1:
+                cnt1 += 1
+            elif col < min2:
+                min2 = col
         matched = False
-        any_proc = False
         for i in range(n):
-            if prs[i]:
-                any_proc = True
             fire[i] = -1
             c = cells[i]
             for k in range(n_rules):
@@ -295,64 +375,49 @@ def _search(
                     fire[i] = k
                     matched = True
                     break
-        if rr and not any_proc and not matched:
+        if rr and n_proc == 0 and not matched:
             flags[u] |= 2  # a whole round in which no rule fires
             ctr[2] += 1
             continue
         any_succ = False
         for k in range(n_rules):
+            moves = rule_moves[k] != 0
             for i in range(n):
-                if fire[i] != k or (rr and prs[i]):
+                if fire[i] != k or (fld[i] & pb):
                     continue
-                moves = rule_moves[k] != 0
                 dest = cells[i] + rule_off[k]
                 for m in range(n):
-                    nc[m] = cells[m]
-                    ns[m] = sts[m]
-                    npr[m] = prs[m] if rr else 0
-                nc[i] = dest
-                if rule_set[k] >= 0:
-                    ns[i] = rule_set[k]
+                    nf[m] = fld[m]
+                st_new = sts[i] if rule_set[k] < 0 else rule_set[k]
+                nf[i] = (dest << cs) | (st_new << pb) | pb
+                if rr and n_proc + 1 == n:
+                    for m in range(n):
+                        nf[m] &= ~1  # the round is over
                 split = False
                 shift = 0
                 if moves:
                     grid[cells[i]] = bases[b, cells[i]]
                     grid[dest] = MODULE
-                    stamp += 1
-                    split = not _connected(grid, nc, n, fw, fbits, seen, stamp, stack)
+                    if not _locally_connected(grid, cells[i], dest, ring, fbits):
+                        stamp += 1
+                        split = not _connected(grid, dest, n, fw, fbits, seen, stamp, stack)
                     grid[dest] = bases[b, dest]
                     grid[cells[i]] = MODULE + sts[i]
-                    mincol = fbits
-                    for m in range(n):
-                        col = nc[m] % fw
-                        if col < mincol:
-                            mincol = col
+                    mincol = min2 if (cols[i] == min1 and cnt1 == 1) else min1
+                    mincol = min(mincol, cols[i] + rule_dx[k])
                     shift = mincol - pad
-                if rr:
-                    npr[i] = 1
-                    full = True
-                    for m in range(n):
-                        if npr[m] == 0:
-                            full = False
-                            break
-                    if full:
+                    # keep the modules sorted by cell: move entry i to its place
+                    j = i
+                    while j > 0 and nf[j - 1] > nf[j]:
+                        nf[j - 1], nf[j] = nf[j], nf[j - 1]
+                        j -= 1
+                    while j < n - 1 and nf[j + 1] < nf[j]:
+                        nf[j + 1], nf[j] = nf[j], nf[j + 1]
+                        j += 1
+                    if shift != 0:
+                        delta = shift << cs
                         for m in range(n):
-                            npr[m] = 0
-                # keep the modules sorted by cell: move entry i to its place
-                j = i
-                while j > 0 and nc[j - 1] > nc[j]:
-                    nc[j - 1], nc[j] = nc[j], nc[j - 1]
-                    ns[j - 1], ns[j] = ns[j], ns[j - 1]
-                    npr[j - 1], npr[j] = npr[j], npr[j - 1]
-                    j -= 1
-                while j < n - 1 and nc[j + 1] < nc[j]:
-                    nc[j + 1], nc[j] = nc[j], nc[j + 1]
-                    ns[j + 1], ns[j] = ns[j], ns[j + 1]
-                    npr[j + 1], npr[j] = npr[j], npr[j + 1]
-                    j += 1
-                if shift != 0:
-                    for m in range(n):
-                        nc[m] -= shift
+                            nf[m] -= delta
                 new_code = _offset_code(fx0 + shift, prm)
                 n_emit = 1
                 exact = 1
@@ -360,7 +425,7 @@ def _search(
                     n_emit = 2  # see Explorer.successors: both successors, marked inexact
                     exact = 0
                 for e in range(n_emit):
-                    _encode(nc, ns, npr, new_code if e == 0 else 1, row, prm)
+                    _encode(nf, new_code if e == 0 else 1, row, prm)
                     any_succ = True
                     v, slot = _find(states, table, row, w)
                     if v < 0:
@@ -385,20 +450,15 @@ def _search(
                     ctr[1] += 1
         if rr:
             for i in range(n):
-                if prs[i] or fire[i] >= 0:
+                if (fld[i] & 1) or fire[i] >= 0:
                     continue
                 for m in range(n):
-                    npr[m] = prs[m]
-                npr[i] = 1
-                full = True
-                for m in range(n):
-                    if npr[m] == 0:
-                        full = False
-                        break
-                if full:
+                    nf[m] = fld[m]
+                nf[i] |= 1
+                if n_proc + 1 == n:
                     for m in range(n):
-                        npr[m] = 0
-                _encode(cells, sts, npr, code, row, prm)
+                        nf[m] &= ~1
+                _encode(nf, code, row, prm)
                 any_succ = True
                 v, slot = _find(states, table, row, w)
                 if v < 0:
@@ -449,11 +509,16 @@ class CompiledSpace:
         if n_cats > 64:
             raise CompileUnsupported("more than 64 cell categories")
         for tests_k, rule in zip(ex.rule_tests, rules.rules, strict=True):
-            for (dx, dy), allowed in sorted(rule.cells.items()):
-                if len(allowed) == n_cats:
-                    continue
-                offs.append(dy * ex.fw + dx)
-                masks.append(sum(1 << c for c in allowed))
+            # Tests that reject modules first: inside the robot they fail at once (the tests
+            # are ANDed, so their order changes the speed only).
+            tests = [
+                (len(allowed & set(range(MODULE, n_cats))), dy * ex.fw + dx, sum(1 << c for c in allowed))
+                for (dx, dy), allowed in sorted(rule.cells.items())
+                if len(allowed) != n_cats
+            ]
+            for _, off, mask in sorted(tests, key=lambda t: t[0]):
+                offs.append(off)
+                masks.append(mask)
             starts.append(len(offs))
             assert starts[-1] - starts[-2] == len(tests_k)
             if rule.move != 0:
@@ -503,17 +568,15 @@ class CompiledSpace:
                 items.append((low.bit_length() - 1, s, 1 if proc & low else 0))
                 bb ^= low
         items.sort()
-        cells = np.array([c for c, _, _ in items], np.int64)
-        sts = np.array([s for _, s, _ in items], np.int64)
-        prs = np.array([q for _, _, q in items], np.int64)
+        pb = int(self.explorer.round_robin)
+        cs = self.state_bits + pb
+        fld = np.array([(c << cs) | (st << pb) | (q & pb) for c, st, q in items], np.int64)
         row = np.zeros(self.n_words, np.uint64)
-        _encode(cells, sts, prs, code, row, self.prm)
+        _encode(fld, code, row, self.prm)
         return row
 
     def key_of_row(self, row: np.ndarray) -> int:
-        n = self.explorer.n_modules
-        cells, sts, prs = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
-        code = _decode(np.asarray(row, np.uint64), cells, sts, prs, self.prm)
+        cells, sts, prs, code = _rows_to_modules(np.asarray(row, np.uint64), self.prm)
         boards = [0] * self.explorer.n_states
         proc = 0
         for c, s, q in zip(cells.tolist(), sts.tolist(), prs.tolist(), strict=True):
