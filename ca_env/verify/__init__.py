@@ -11,8 +11,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 
-from ca_env.verify.explore import SCHEDULERS, Explorer, TerrainZones, VerifyError
+from ca_env.verify.explore import (
+    DEFAULT_MAX_STATES,
+    SCHEDULERS,
+    Explorer,
+    TerrainZones,
+    VerifyError,
+    default_max_states,
+)
 from ca_env.verify.report import (
     HOLDS,
     PROPERTIES,
@@ -36,6 +44,7 @@ __all__ = [
     "VerifyError",
     "VerifyResult",
     "add_parser",
+    "default_max_states",
     "format_trace",
     "verify",
 ]
@@ -67,7 +76,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shape", required=True, help="robot block WxH, e.g. 4x2 (keep it small)")
     p.add_argument("--terrain", default="flat", help=terrain_spec_help())
     p.add_argument("--scheduler", default="round-robin", choices=list(SCHEDULERS))
-    p.add_argument("--max-states", type=_max_states, default=None, help="stop after this many states")
+    p.add_argument(
+        "--max-states",
+        type=_max_states,
+        default=None,
+        help=f"stop after this many states (default: from the free memory, at most {DEFAULT_MAX_STATES:,}); "
+        "then every undecided verdict is 'unknown (bound reached)'",
+    )
+    p.add_argument(
+        "--reference", action="store_true", help="use the slow Python search (the compiled one's cross-check)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
     p.add_argument("--json", action="store_true", help="print one JSON object (with counterexamples)")
     p.add_argument("--trace-gif", metavar="PATH", help="write the first counterexample as a GIF")
     p.add_argument("--quiet", action="store_true", help="verdicts only, no counterexample frames")
@@ -77,10 +96,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def cmd_verify(args: argparse.Namespace) -> int:
     from ca_env.cli import CliError
 
+    progress = None if args.no_progress else _Progress()
     try:
-        result = verify(args.rules, args.shape, args.terrain, args.scheduler, args.max_states)
+        result = verify(
+            args.rules, args.shape, args.terrain, args.scheduler, args.max_states, args.reference, progress
+        )
     except VerifyError as exc:
         raise CliError(str(exc)) from None
+    finally:
+        if progress is not None:
+            progress.close()
     if args.trace_gif:
         if not result.traces:
             raise CliError(f"--trace-gif {args.trace_gif}: nothing to draw, no property was violated")
@@ -109,3 +134,36 @@ def summary_line(result: VerifyResult) -> str:
         f"{result.seconds:.2f} s, {result.states_per_second:.0f} states/s, "
         f"{result.bytes_per_state:.0f} bytes/state"
     )
+
+
+class _Progress:
+    """One stderr line, rewritten in place on a terminal (a new line every 10 s otherwise).
+
+    Why: a 5x4 search runs for minutes; silence is indistinguishable from a hang.
+    """
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.shown = False
+        self.last = 0.0
+
+    def __call__(self, info: dict) -> None:
+        if not self.tty and info["seconds"] - self.last < 10.0:
+            return
+        self.last = info["seconds"]
+        line = (
+            f"verify: {info['states']:,} states, {info['transitions']:,} transitions, "
+            f"{info['frontier']:,} to expand, {info['seconds']:.0f} s"
+        )
+        if self.tty:
+            sys.stderr.write("\r" + line + "\x1b[K")
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+        self.shown = True
+
+    def close(self) -> None:
+        if self.shown and self.tty:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+        self.shown = False

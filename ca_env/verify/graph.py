@@ -83,10 +83,36 @@ def _tarjan(n, indptr, targets):
     return comp
 
 
+@nb.njit(cache=True)
+def _is_sorted(a):
+    for i in range(1, a.shape[0]):
+        if a[i] < a[i - 1]:
+            return False
+    return True
+
+
+@nb.njit(cache=True)
+def _same_component(comp, src, dst):
+    out = np.empty(src.shape[0], np.bool_)
+    for e in range(src.shape[0]):
+        out[e] = comp[src[e]] == comp[dst[e]]
+    return out
+
+
 def strongly_connected(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """SCC id of every node of the graph with edges src[i] -> dst[i]."""
-    order = np.argsort(src, kind="stable")
-    targets = np.ascontiguousarray(dst[order], dtype=np.int64)
+    """SCC id of every node of the graph with edges src[i] -> dst[i].
+
+    Edges already grouped by source (the BFS's order) are used in place: on tens of millions
+    of edges the sort and its int64 copies would cost more memory than the search itself.
+    """
+    src = np.asarray(src)
+    dst = np.asarray(dst)
+    if _is_sorted(src):
+        targets = np.ascontiguousarray(dst)
+    else:
+        order = np.argsort(src, kind="stable")
+        targets = np.ascontiguousarray(dst[order], dtype=np.int64)
+        del order
     indptr = np.zeros(n + 1, np.int64)
     np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
     return _tarjan(n, indptr, targets)
@@ -97,7 +123,7 @@ def _cyclic_edges(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     if len(src) == 0:
         return np.zeros(0, bool)
     comp = strongly_connected(n, src, dst)
-    return comp[src] == comp[dst]
+    return _same_component(comp, np.asarray(src), np.asarray(dst))
 
 
 @nb.njit(cache=True)
@@ -182,9 +208,13 @@ def find_non_progress_cycle(
 
     Among zero cycles, the one through the state closest to the start (BFS ``depth``) is returned.
     """
-    src = np.asarray(src, np.int64)
-    dst = np.asarray(dst, np.int64)
-    w = np.asarray(dx, np.int64)
+    src = np.asarray(src)  # int32 or int64 as given: no wide copies of large edge arrays
+    dst = np.asarray(dst)
+    w = np.asarray(dx)
+    if not (np.issubdtype(src.dtype, np.integer) and np.issubdtype(dst.dtype, np.integer)):
+        src, dst = src.astype(np.int64), dst.astype(np.int64)
+    if not np.issubdtype(w.dtype, np.integer):
+        w = w.astype(np.int64)
     inside = _cyclic_edges(n, src, dst)
     if not inside.any():
         return None
@@ -196,7 +226,7 @@ def find_non_progress_cycle(
     else:
         pot = np.zeros(n, np.int64)
     zero = np.zeros(len(src), bool)
-    zero[e_in] = (w[e_in] + pot[src[e_in]] - pot[dst[e_in]]) == 0
+    zero[e_in] = (w[e_in].astype(np.int64) + pot[src[e_in]] - pot[dst[e_in]]) == 0
     if not zero.any():
         return None
     z_idx = np.nonzero(zero)[0]
