@@ -330,3 +330,78 @@ def test_twentytwo_async_livelock_is_a_state_toggle_over_a_step():
     trace = result.traces["progress"]
     cycle = trace.steps[trace.cycle_start :]
     assert {s.move for s in cycle} == {"stay"} and len({s.module for s in cycle}) == 1
+
+
+# -- the compiled search against the Python reference -------------------------------------------
+
+_CROSS = [
+    ("five", "3x2", "flat", "round-robin"),
+    ("five", "3x3", "flat", "round-robin"),
+    ("five", "4x2", "flat", "async"),
+    ("eight", "3x2", "step:x=4,h=2", "round-robin"),
+    ("eight", "3x2", "bumps:x=4,h=1,w=1,gap=2,n=2", "round-robin"),
+    ("twentytwo", "3x2", "wall:x=4,h=3,w=1", "async"),  # over-approximated (inexact) edges
+    ("twentytwo", "3x2", "step:x=4,h=2", "round-robin"),
+]
+
+
+@pytest.mark.parametrize(("rules", "shape", "terrain", "scheduler"), _CROSS)
+def test_compiled_search_equals_the_reference(rules, shape, terrain, scheduler):
+    """Same states in the same order, same BFS tree and the same edges, element for element."""
+    explorer = Explorer(load_rules(rules), parse_shape(shape), parse_terrain(terrain), scheduler)
+    fast = explorer.explore()
+    ref = explorer.explore(reference=True)
+    assert fast.complete and ref.complete
+    assert list(fast.keys) == list(ref.keys)
+    for name in (
+        "parent",
+        "via_cell",
+        "via_rule",
+        "via_exact",
+        "edge_src",
+        "edge_dst",
+        "edge_dx",
+        "edge_exact",
+    ):
+        assert np.array_equal(np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))), name
+    assert list(fast.split_states) == list(ref.split_states)
+    assert list(fast.deadlock_states) == list(ref.deadlock_states)
+    assert fast.info["key_bytes"] <= 64
+
+
+@pytest.mark.parametrize(("rules", "shape", "terrain", "scheduler"), _CROSS)
+def test_compiled_verdicts_and_traces_equal_the_reference(rules, shape, terrain, scheduler):
+    fast = verify(rules, shape, terrain, scheduler)
+    ref = verify(rules, shape, terrain, scheduler, reference=True)
+    assert (fast.states, fast.transitions, fast.verdicts, fast.exact) == (
+        ref.states,
+        ref.transitions,
+        ref.verdicts,
+        ref.exact,
+    )
+    assert {k: t.as_dict() for k, t in fast.traces.items()} == {k: t.as_dict() for k, t in ref.traces.items()}
+
+
+@pytest.mark.parametrize("limit", [1, 2, 50, 777])
+def test_compiled_bound_stops_where_the_reference_stops(limit):
+    explorer = Explorer(load_rules("five"), parse_shape("3x3"), parse_terrain("flat"), "round-robin")
+    fast, ref = explorer.explore(limit), explorer.explore(limit, reference=True)
+    assert not fast.complete and not ref.complete
+    assert (fast.num_states, fast.num_transitions, fast.expanded) == (
+        ref.num_states,
+        ref.num_transitions,
+        ref.expanded,
+    )
+    assert list(fast.keys) == list(ref.keys)
+
+
+def test_default_bound_is_finite_and_large():
+    from ca_env.verify import default_max_states
+
+    assert 1_000_000 <= default_max_states() <= 50_000_000
+
+
+def test_cli_huge_shape_is_a_one_line_error(capsys):
+    assert main(["verify", "--shape", "1000x1000", "--max-states", "10"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ca-env: error:") and "too large" in err and err.count("\n") == 1

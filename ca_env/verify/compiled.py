@@ -547,7 +547,13 @@ class CompiledSpace:
         self.bases = bases
         self.prm = np.zeros(18, np.int64)
         p = self.prm
-        p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = self.n_words, n, fbw, cell_bits, state_bits
+        p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = (
+            self.n_words,
+            n,
+            fbw,
+            cell_bits,
+            state_bits,
+        )
         p[P_RR], p[P_FW], p[P_FBITS], p[P_PAD] = int(ex.round_robin), ex.fw, ex.fbits, ex.pad
         p[P_INVARIANT], p[P_EAST], p[P_RX] = int(ex.zones.invariant), ex.zones.east, ex.rx
         p[P_FX_LO], p[P_N_FX], p[P_CODE_WORD], p[P_PER_WORD] = fx_lo, len(fx_range), code_word, per
