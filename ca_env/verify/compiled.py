@@ -8,7 +8,7 @@ A state is a fixed row of ``uint64`` words instead of a big Python int: its modu
 frame cell, each packed as ``cell | state << cell_bits | processed << (cell_bits + state_bits)``
 (a few modules per word, fields never straddle a word), plus one word for the terrain-offset
 code when the terrain is not flat. A 5x4 robot of the 5-rule set is 4 words (32 bytes). The
-visited set is an open-addressing hash table of ``int32`` state indices over those rows; parents,
+visited set is an open-addressing hash table of state indices (with hash fingerprints) over those rows; parents,
 actions and flags are per-state arrays and edges are ``int32``/``int8`` arrays in BFS order.
 The search runs in chunks so Python can grow the arrays and print progress between them.
 """
@@ -76,34 +76,48 @@ def _hash_row(row, w):
 
 @nb.njit(cache=True)
 def _find(states, table, row, w):
-    """(index of the state equal to row or -1, slot where it is or would go)."""
+    """(index of the state equal to row or -1, slot where it is or would go).
+
+    A slot holds ``fingerprint << 32 | index`` (-1 when empty): the row itself, a cache miss
+    away, is only read when the fingerprint (high hash bits) matches.
+    """
+    h = _hash_row(row, w)
     mask = np.uint64(table.shape[0] - 1)
-    slot = np.int64(_hash_row(row, w) & mask)
+    fp = np.int64(h >> np.uint64(33))
+    slot = np.int64(h & mask)
     while True:
-        idx = table[slot]
-        if idx < 0:
+        entry = table[slot]
+        if entry < 0:
             return -1, slot
-        same = True
-        for j in range(w):
-            if states[idx, j] != row[j]:
-                same = False
-                break
-        if same:
-            return idx, slot
+        if (entry >> 32) == fp:
+            idx = entry & 0xFFFFFFFF
+            same = True
+            for j in range(w):
+                if states[idx, j] != row[j]:
+                    same = False
+                    break
+            if same:
+                return idx, slot
         slot = (slot + 1) & (table.shape[0] - 1)
+
+
+@nb.njit(cache=True, inline="always")
+def _entry(row, w, idx):
+    return (np.int64(_hash_row(row, w) >> np.uint64(33)) << 32) | idx
 
 
 @nb.njit(cache=True)
 def _rehash(states, n_states, size):
     """A fresh table of ``size`` slots (a power of two) holding states 0 .. n_states - 1."""
-    table = np.full(size, -1, np.int32)
+    table = np.full(size, -1, np.int64)
     w = states.shape[1]
     mask = np.uint64(size - 1)
     for i in range(n_states):
-        slot = np.int64(_hash_row(states[i], w) & mask)
+        h = _hash_row(states[i], w)
+        slot = np.int64(h & mask)
         while table[slot] >= 0:
             slot = (slot + 1) & (size - 1)
-        table[slot] = i
+        table[slot] = (np.int64(h >> np.uint64(33)) << 32) | i
     return table
 
 
@@ -436,7 +450,7 @@ def _search(
                         ctr[0] += 1
                         for t in range(w):
                             states[v, t] = row[t]
-                        table[slot] = v
+                        table[slot] = _entry(row, w, v)
                         parent[v] = u
                         via_cell[v] = cells[i]
                         via_rule[v] = k
@@ -469,7 +483,7 @@ def _search(
                     ctr[0] += 1
                     for t in range(w):
                         states[v, t] = row[t]
-                    table[slot] = v
+                    table[slot] = _entry(row, w, v)
                     parent[v] = u
                     via_cell[v] = cells[i]
                     via_rule[v] = -1
@@ -607,7 +621,7 @@ class CompiledSpace:
         cap = min(limit, 1 << 12) + 3 * n
         ecap = 4 * cap
         states = np.zeros((cap, w), np.uint64)
-        table = np.full(_pow2(4 * cap), -1, np.int32)
+        table = np.full(_pow2(4 * cap), -1, np.int64)
         parent = np.empty(cap, np.int32)
         via_cell = np.empty(cap, np.int16)  # frame cells < 2**15 (Explorer checks)
         via_rule = np.empty(cap, np.int8)

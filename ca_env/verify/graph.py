@@ -218,15 +218,17 @@ def find_non_progress_cycle(
     inside = _cyclic_edges(n, src, dst)
     if not inside.any():
         return None
-    e_in = np.nonzero(inside)[0]
-    if (w[e_in] < 0).any():
+    if (inside & (w < 0)).any():
+        e_in = np.nonzero(inside)[0]
         pot, neg = _bellman_ford(n, src[e_in], dst[e_in], w[e_in])
         if neg is not None:
             return [int(e_in[e]) for e in neg]
-    else:
-        pot = np.zeros(n, np.int64)
-    zero = np.zeros(len(src), bool)
-    zero[e_in] = (w[e_in].astype(np.int64) + pot[src[e_in]] - pot[dst[e_in]]) == 0
+        zero = np.zeros(len(src), bool)
+        zero[e_in] = (w[e_in].astype(np.int64) + pot[src[e_in]] - pot[dst[e_in]]) == 0
+        del e_in
+    else:  # pi = 0: the reduced weights are the weights (no index arrays over all edges)
+        zero = inside & (w == 0)
+    del inside
     if not zero.any():
         return None
     z_idx = np.nonzero(zero)[0]
