@@ -653,14 +653,17 @@ class CompiledSpace:
             if status == _GROW:
                 ns, ne = int(ctr[0]), int(ctr[1])
                 if ns + 3 * n > states.shape[0]:
-                    new_cap = min(2 * states.shape[0], max(limit + 3 * n, states.shape[0] + 1))
+                    grow = 2 if states.shape[0] < 1 << 23 else 1.5
+                    new_cap = min(int(grow * states.shape[0]), max(limit + 3 * n, states.shape[0] + 1))
                     new_cap = max(new_cap, ns + 3 * n)
                     states = _grown(states, new_cap, ns)
                     parent, via_cell, via_rule, via_exact, flags = (
                         _grown(a, new_cap, ns) for a in (parent, via_cell, via_rule, via_exact, flags)
                     )
                 if ne + 3 * n > edge_dst.shape[0]:
-                    new_e = 2 * edge_dst.shape[0]
+                    # doubling while small, then by half: a 5x4 run holds ~0.5G edges
+                    new_e = edge_dst.shape[0] * (2 if edge_dst.shape[0] < 1 << 26 else 1.5)
+                    new_e = int(new_e) + 3 * n
                     edge_src, edge_dst, edge_dx, edge_exact = (
                         _grown(a, new_e, ne) for a in (edge_src, edge_dst, edge_dx, edge_exact)
                     )
