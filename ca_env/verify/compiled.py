@@ -1,0 +1,741 @@
+"""Compiled breadth-first search: the successor function of ``explore.py`` in numba.
+
+Same model, same successor order, so the same state numbering, edges, verdicts and shortest
+counterexamples as :meth:`Explorer.explore_reference` (the slow, obviously-correct Python
+version, kept as the reference and cross-checked in the tests).
+
+A state is a fixed row of ``uint64`` words instead of a big Python int: its modules sorted by
+frame cell, each packed as ``cell | state << cell_bits | processed << (cell_bits + state_bits)``
+(a few modules per word, fields never straddle a word), plus one word for the terrain-offset
+code when the terrain is not flat. A 5x4 robot of the 5-rule set is 4 words (32 bytes). The
+visited set is an open-addressing hash table of state indices (with hash fingerprints) over those rows; parents,
+actions and flags are per-state arrays and edges are ``int32``/``int8`` arrays in BFS order.
+The search runs in chunks so Python can grow the arrays and print progress between them.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE
+from ca_env.verify.exploration import Exploration
+
+# Status codes of one chunk of the search.
+_DONE, _GROW, _BOUND, _PAUSE = 0, 1, 2, 3
+
+# Indices into the integer parameter vector handed to the kernel.
+(
+    P_W,
+    P_N,
+    P_FBW,
+    P_CELL_BITS,
+    P_STATE_BITS,
+    P_RR,
+    P_FW,
+    P_FBITS,
+    P_PAD,
+    P_INVARIANT,
+    P_EAST,
+    P_RX,
+    P_FX_LO,
+    P_N_FX,
+    P_CODE_WORD,
+    P_PER_WORD,
+    P_LIMIT,
+    P_SIZE,
+) = range(18)
+
+_U1 = np.uint64(1)
+_HASH_C1 = np.uint64(0xFF51AFD7ED558CCD)
+_HASH_C2 = np.uint64(0xC4CEB9FE1A85EC53)
+_HASH_SEED = np.uint64(0x9E3779B97F4A7C15)
+
+
+class CompileUnsupported(Exception):
+    """The rule set uses something the compiled path does not model; use the reference."""
+
+
+@nb.njit(cache=True, inline="always")
+def _hash_row(row, w):
+    h = _HASH_SEED
+    for j in range(w):
+        h ^= row[j]
+        h *= _HASH_C1
+        h ^= h >> np.uint64(33)
+    h *= _HASH_C2
+    h ^= h >> np.uint64(29)
+    return h
+
+
+@nb.njit(cache=True)
+def _find(states, table, row, w):
+    """(index of the state equal to row or -1, slot where it is or would go).
+
+    A slot holds ``fingerprint << 32 | index`` (-1 when empty): the row itself, a cache miss
+    away, is only read when the fingerprint (high hash bits) matches.
+    """
+    h = _hash_row(row, w)
+    mask = np.uint64(table.shape[0] - 1)
+    fp = np.int64(h >> np.uint64(33))
+    slot = np.int64(h & mask)
+    while True:
+        entry = table[slot]
+        if entry < 0:
+            return -1, slot
+        if (entry >> 32) == fp:
+            idx = entry & 0xFFFFFFFF
+            same = True
+            for j in range(w):
+                if states[idx, j] != row[j]:
+                    same = False
+                    break
+            if same:
+                return idx, slot
+        slot = (slot + 1) & (table.shape[0] - 1)
+
+
+@nb.njit(cache=True, inline="always")
+def _entry(row, w, idx):
+    return (np.int64(_hash_row(row, w) >> np.uint64(33)) << 32) | idx
+
+
+@nb.njit(cache=True)
+def _rehash(states, n_states, size):
+    """A fresh table of ``size`` slots (a power of two) holding states 0 .. n_states - 1."""
+    table = np.full(size, -1, np.int64)
+    w = states.shape[1]
+    mask = np.uint64(size - 1)
+    for i in range(n_states):
+        h = _hash_row(states[i], w)
+        slot = np.int64(h & mask)
+        while table[slot] >= 0:
+            slot = (slot + 1) & (size - 1)
+        table[slot] = (np.int64(h >> np.uint64(33)) << 32) | i
+    return table
+
+
+@nb.njit(cache=True)
+def bfs_depths(parent):
+    """BFS depth of every state (a parent always has a smaller index than its child)."""
+    n = parent.shape[0]
+    depth = np.zeros(n, np.int64)
+    for i in range(1, n):
+        depth[i] = depth[parent[i]] + 1
+    return depth
+
+
+@nb.njit(cache=True, inline="always")
+def _offset_code(fx0, prm):
+    if prm[P_INVARIANT]:
+        return 0
+    if fx0 + prm[P_PAD] - prm[P_RX] >= prm[P_EAST]:
+        return 1
+    return 2 + (2 * fx0 if fx0 >= 0 else -2 * fx0 - 1)
+
+
+@nb.njit(cache=True, inline="always")
+def _fx0_of_code(code, prm):
+    if code == 0:
+        return 0
+    if code == 1:
+        return prm[P_EAST] + prm[P_RX] - prm[P_PAD]
+    z = code - 2
+    return z // 2 if z % 2 == 0 else -(z + 1) // 2
+
+
+@nb.njit(cache=True, inline="always")
+def _encode(fld, code, row, prm):
+    """Pack the module fields (sorted by cell) and the offset code into one row."""
+    w = prm[P_W]
+    for j in range(w):
+        row[j] = np.uint64(0)
+    per = prm[P_PER_WORD]
+    fbw = np.uint64(prm[P_FBW])
+    wi = 0
+    k = 0
+    sh = np.uint64(0)
+    for i in range(prm[P_N]):
+        row[wi] |= np.uint64(fld[i]) << sh
+        k += 1
+        sh += fbw
+        if k == per:
+            wi += 1
+            k = 0
+            sh = np.uint64(0)
+    if prm[P_CODE_WORD]:
+        row[w - 1] = np.uint64(code)
+
+
+@nb.njit(cache=True, inline="always")
+def _decode(row, fld, prm):
+    """Module fields ``cell << (state_bits + p) | state << p | processed`` of a row; its code."""
+    per = prm[P_PER_WORD]
+    fbw = np.uint64(prm[P_FBW])
+    fmask = (_U1 << fbw) - _U1
+    wi = 0
+    k = 0
+    sh = np.uint64(0)
+    for i in range(prm[P_N]):
+        fld[i] = np.int64((row[wi] >> sh) & fmask)
+        k += 1
+        sh += fbw
+        if k == per:
+            wi += 1
+            k = 0
+            sh = np.uint64(0)
+    if prm[P_CODE_WORD]:
+        return np.int64(row[prm[P_W] - 1])
+    return 0
+
+
+@nb.njit(cache=True)
+def _rows_to_modules(row, prm):
+    """(cells, states, processed, code) of one row, for conversions outside the search."""
+    n = prm[P_N]
+    fld = np.empty(n, np.int64)
+    code = _decode(row, fld, prm)
+    pb = prm[P_RR]
+    cs = prm[P_STATE_BITS] + pb
+    return fld >> cs, (fld >> pb) & ((1 << prm[P_STATE_BITS]) - 1), fld & pb, code
+
+
+@nb.njit(cache=True)
+def _connected(grid, start, n, fw, fbits, seen, stamp, stack):
+    """Whether the modules (grid values >= MODULE) are one face-connected piece."""
+    sp = 0
+    stack[0] = start
+    seen[start] = stamp
+    sp = 1
+    count = 0
+    while sp > 0:
+        sp -= 1
+        q = stack[sp]
+        count += 1
+        for d in range(4):
+            if d == 0:
+                r = q + 1
+            elif d == 1:
+                r = q - 1
+            elif d == 2:
+                r = q + fw
+            else:
+                r = q - fw
+            if 0 <= r < fbits and grid[r] >= MODULE and seen[r] != stamp:
+                seen[r] = stamp
+                stack[sp] = r
+                sp += 1
+    return count == n
+
+
+@nb.njit(cache=True, inline="always")
+def _locally_connected(grid, c_old, dest, ring, fbits):
+    """Sufficient test that a connected robot stays connected when c_old's module moves to dest.
+
+    The modules 4-adjacent to c_old (after the move, dest included) all lie in one run of
+    occupied cells of c_old's 8-ring (consecutive ring cells are 4-adjacent), so every piece
+    that touched c_old is still joined through the ring. False means "flood-fill to decide".
+    """
+    occ = 0
+    need = 0
+    for r in range(8):
+        q = c_old + ring[r]
+        if 0 <= q < fbits and grid[q] >= MODULE:
+            occ |= 1 << r
+            if r % 2 == 0 or q == dest:
+                need |= 1 << r
+    found_dest = False
+    for r in range(8):
+        if c_old + ring[r] == dest:
+            found_dest = True
+    if not found_dest:
+        return False
+    if occ == 255:
+        return True
+    start = 0
+    while occ & (1 << start):
+        start += 1
+    run = 0
+    need_run = -1
+    for t in range(1, 9):
+        r = (start + t) % 8
+        if occ & (1 << r):
+            if not occ & (1 << ((r + 7) % 8)):
+                run += 1
+            if need & (1 << r):
+                if need_run < 0:
+                    need_run = run
+                elif need_run != run:
+                    return False
+    return True
+
+
+@nb.njit(cache=True)
+def _search(
+    prm,
+    ctr,
+    budget,
+    states,
+    table,
+    parent,
+    via_cell,
+    via_rule,
+    via_exact,
+    flags,
+    edge_src,
+    edge_dst,
+    edge_dx,
+    edge_exact,
+    test_start,
+    test_off,
+    test_mask,
+    rule_off,
+    rule_dx,
+    rule_moves,
+    rule_set,
+    bases,
+):
+    """Expand states from ctr[2] in index order (split states are skipped) until done or paused.
+
+    ctr: [n_states, n_edges, head, expanded, stamp]. flags: bit 0 split, bit 1 deadlock.
+    Returns _DONE, _GROW (arrays too small for one more expansion), _BOUND or _PAUSE.
+    """
+    n = prm[P_N]
+    w = prm[P_W]
+    fw = prm[P_FW]
+    fbits = prm[P_FBITS]
+    pad = prm[P_PAD]
+    rr = prm[P_RR] != 0
+    pb = prm[P_RR]  # bits of the processed flag in a field (0 for async)
+    cs = prm[P_STATE_BITS] + pb  # where the cell sits in a field
+    smask = (1 << prm[P_STATE_BITS]) - 1
+    limit = prm[P_LIMIT]
+    n_rules = rule_off.shape[0]
+    max_new = 3 * n
+    fld = np.empty(n, np.int64)
+    cells = np.empty(n, np.int64)
+    sts = np.empty(n, np.int64)
+    nf = np.empty(n, np.int64)
+    fire = np.empty(n, np.int64)
+    cols = np.empty(n, np.int64)
+    row = np.empty(w, np.uint64)
+    grid = np.empty(fbits, np.uint8)
+    seen = np.zeros(fbits, np.int64)
+    stack = np.empty(n + 1, np.int64)
+    stamp = ctr[4]
+    done_budget = 0
+    ring = np.array([fw, fw + 1, 1, 1 - fw, -fw, -fw - 1, -1, fw - 1], np.int64)  # N NE E SE S SW W NW
+    while ctr[2] < ctr[0]:
+        u = ctr[2]
+        if flags[u] & 1:
+            ctr[2] += 1
+            continue
+        if (
+            ctr[0] + max_new > states.shape[0]
+            or ctr[1] + max_new > edge_dst.shape[0]
+            or 2 * (ctr[0] + max_new) > table.shape[0]
+        ):
+            ctr[4] = stamp
+            return _GROW
+        if done_budget >= budget:
+            ctr[4] = stamp
+            return _PAUSE
+        done_budget += 1
+        ctr[3] += 1
+        code = _decode(states[u], fld, prm)
+        fx0 = _fx0_of_code(code, prm)
+        b = 0
+        if not prm[P_INVARIANT]:
+            b = min(max(fx0 - prm[P_FX_LO], 0), prm[P_N_FX] - 1)
+        grid[:] = bases[b]
+        min1 = fbits  # smallest module column, how many modules have it, next smallest column
+        cnt1 = 0
+        min2 = fbits
+        n_proc = 0
+        for i in range(n):
+            c = fld[i] >> cs
+            cells[i] = c
+            sts[i] = (fld[i] >> pb) & smask
+            n_proc += fld[i] & pb
+            grid[c] = MODULE + sts[i]
+            col = c % fw
+            cols[i] = col
+            if col < min1:
+                min2 = min1
+                min1 = col
+                cnt1 = 1
+            elif col == min1:
+                cnt1 += 1
+            elif col < min2:
+                min2 = col
+        matched = False
+        for i in range(n):
+            fire[i] = -1
+            c = cells[i]
+            for k in range(n_rules):
+                ok = True
+                for j in range(test_start[k], test_start[k + 1]):
+                    q = c + test_off[j]
+                    if q < 0 or q >= fbits or not ((test_mask[j] >> np.uint64(grid[q])) & _U1):
+                        ok = False
+                        break
+                if ok:
+                    fire[i] = k
+                    matched = True
+                    break
+        if rr and n_proc == 0 and not matched:
+            flags[u] |= 2  # a whole round in which no rule fires
+            ctr[2] += 1
+            continue
+        any_succ = False
+        for k in range(n_rules):
+            moves = rule_moves[k] != 0
+            for i in range(n):
+                if fire[i] != k or (fld[i] & pb):
+                    continue
+                dest = cells[i] + rule_off[k]
+                for m in range(n):
+                    nf[m] = fld[m]
+                st_new = sts[i] if rule_set[k] < 0 else rule_set[k]
+                nf[i] = (dest << cs) | (st_new << pb) | pb
+                if rr and n_proc + 1 == n:
+                    for m in range(n):
+                        nf[m] &= ~1  # the round is over
+                split = False
+                shift = 0
+                if moves:
+                    grid[cells[i]] = bases[b, cells[i]]
+                    grid[dest] = MODULE
+                    if not _locally_connected(grid, cells[i], dest, ring, fbits):
+                        stamp += 1
+                        split = not _connected(grid, dest, n, fw, fbits, seen, stamp, stack)
+                    grid[dest] = bases[b, dest]
+                    grid[cells[i]] = MODULE + sts[i]
+                    mincol = min2 if (cols[i] == min1 and cnt1 == 1) else min1
+                    mincol = min(mincol, cols[i] + rule_dx[k])
+                    shift = mincol - pad
+                    # keep the modules sorted by cell: move entry i to its place
+                    j = i
+                    while j > 0 and nf[j - 1] > nf[j]:
+                        nf[j - 1], nf[j] = nf[j], nf[j - 1]
+                        j -= 1
+                    while j < n - 1 and nf[j + 1] < nf[j]:
+                        nf[j + 1], nf[j] = nf[j], nf[j + 1]
+                        j += 1
+                    if shift != 0:
+                        delta = shift << cs
+                        for m in range(n):
+                            nf[m] -= delta
+                new_code = _offset_code(fx0 + shift, prm)
+                n_emit = 1
+                exact = 1
+                if code == 1 and new_code != 1:
+                    n_emit = 2  # see Explorer.successors: both successors, marked inexact
+                    exact = 0
+                for e in range(n_emit):
+                    _encode(nf, new_code if e == 0 else 1, row, prm)
+                    any_succ = True
+                    v, slot = _find(states, table, row, w)
+                    if v < 0:
+                        if ctr[0] >= limit:
+                            ctr[4] = stamp
+                            return _BOUND
+                        v = ctr[0]
+                        ctr[0] += 1
+                        for t in range(w):
+                            states[v, t] = row[t]
+                        table[slot] = _entry(row, w, v)
+                        parent[v] = u
+                        via_cell[v] = cells[i]
+                        via_rule[v] = k
+                        via_exact[v] = exact
+                        flags[v] = 1 if split else 0
+                    ed = ctr[1]
+                    edge_src[ed] = u
+                    edge_dst[ed] = v
+                    edge_dx[ed] = rule_dx[k]
+                    edge_exact[ed] = exact
+                    ctr[1] += 1
+        if rr:
+            for i in range(n):
+                if (fld[i] & 1) or fire[i] >= 0:
+                    continue
+                for m in range(n):
+                    nf[m] = fld[m]
+                nf[i] |= 1
+                if n_proc + 1 == n:
+                    for m in range(n):
+                        nf[m] &= ~1
+                _encode(nf, code, row, prm)
+                any_succ = True
+                v, slot = _find(states, table, row, w)
+                if v < 0:
+                    if ctr[0] >= limit:
+                        ctr[4] = stamp
+                        return _BOUND
+                    v = ctr[0]
+                    ctr[0] += 1
+                    for t in range(w):
+                        states[v, t] = row[t]
+                    table[slot] = _entry(row, w, v)
+                    parent[v] = u
+                    via_cell[v] = cells[i]
+                    via_rule[v] = -1
+                    via_exact[v] = 1
+                    flags[v] = 0
+                ed = ctr[1]
+                edge_src[ed] = u
+                edge_dst[ed] = v
+                edge_dx[ed] = 0
+                edge_exact[ed] = 1
+                ctr[1] += 1
+        if not any_succ:
+            flags[u] |= 2
+        ctr[2] += 1
+    ctr[4] = stamp
+    return _DONE
+
+
+class CompiledSpace:
+    """Packing and kernel inputs for one :class:`Explorer` (same frame, codes and rule order)."""
+
+    def __init__(self, explorer: Any) -> None:  # an explore.Explorer (which imports this module)
+        ex = explorer
+        rules = ex.rules
+        self.explorer = ex
+        n = ex.n_modules
+        cell_bits = max(1, int(ex.fbits - 1).bit_length())
+        state_bits = int(ex.n_states - 1).bit_length()
+        fbw = cell_bits + state_bits + (1 if ex.round_robin else 0)
+        per = 64 // fbw
+        code_word = 0 if ex.zones.invariant else 1
+        self.n_words = -(-n // per) + code_word
+        self.fbw, self.cell_bits, self.state_bits, self.per = fbw, cell_bits, state_bits, per
+        # Rules: flattened tests (frame-bit offset, allowed-category bit mask), first match wins.
+        starts, offs, masks = [0], [], []
+        n_cats = rules.num_categories
+        if n_cats > 64:
+            raise CompileUnsupported("more than 64 cell categories")
+        for tests_k, rule in zip(ex.rule_tests, rules.rules, strict=True):
+            # Tests that reject modules first: inside the robot they fail at once (the tests
+            # are ANDed, so their order changes the speed only).
+            tests = [
+                (len(allowed & set(range(MODULE, n_cats))), dy * ex.fw + dx, sum(1 << c for c in allowed))
+                for (dx, dy), allowed in sorted(rule.cells.items())
+                if len(allowed) != n_cats
+            ]
+            for _, off, mask in sorted(tests, key=lambda t: t[0]):
+                offs.append(off)
+                masks.append(mask)
+            starts.append(len(offs))
+            assert starts[-1] - starts[-2] == len(tests_k)
+            if rule.move != 0:
+                dx, dy = (int(v) for v in DIRECTIONS[rule.move])
+                if rule.cells.get((dx, dy)) != frozenset({EMPTY}):
+                    raise CompileUnsupported(f"rule {rule.name} moves into a cell not tested empty")
+        self.test_start = np.array(starts, np.int64)
+        self.test_off = np.array(offs, np.int64)
+        self.test_mask = np.array(masks, np.uint64)
+        self.rule_off = np.array([m[0] for m in ex.rule_moves], np.int64)
+        self.rule_dx = np.array([m[1] for m in ex.rule_moves], np.int8)
+        self.rule_moves = np.array([m[2] for m in ex.rule_moves], np.int8)
+        self.rule_set = np.array([m[3] for m in ex.rule_moves], np.int64)
+        # Obstacle grids, one per frame position that can differ (the map's edge columns repeat).
+        if ex.zones.invariant:
+            fx_lo, fx_range = 0, [0]
+        else:
+            fx_lo = ex.terrain.x_min - ex.fw
+            fx_range = list(range(fx_lo, ex.terrain.x_min + ex.terrain.width + 1))
+        bases = np.zeros((len(fx_range), ex.fbits), np.uint8)
+        for r, fx0 in enumerate(fx_range):
+            board = ex.obstacle_board(fx0)
+            bits = np.frombuffer(board.to_bytes(-(-ex.fbits // 8) + 1, "little"), np.uint8)
+            solid = np.unpackbits(bits, bitorder="little")[: ex.fbits].astype(bool)
+            bases[r, solid] = 1  # OBSTACLE
+        self.bases = bases
+        self.prm = np.zeros(18, np.int64)
+        p = self.prm
+        p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = (
+            self.n_words,
+            n,
+            fbw,
+            cell_bits,
+            state_bits,
+        )
+        p[P_RR], p[P_FW], p[P_FBITS], p[P_PAD] = int(ex.round_robin), ex.fw, ex.fbits, ex.pad
+        p[P_INVARIANT], p[P_EAST], p[P_RX] = int(ex.zones.invariant), ex.zones.east, ex.rx
+        p[P_FX_LO], p[P_N_FX], p[P_CODE_WORD], p[P_PER_WORD] = fx_lo, len(fx_range), code_word, per
+
+    @property
+    def key_bytes(self) -> int:
+        """Bytes of one packed state."""
+        return 8 * self.n_words
+
+    # -- conversion to and from the reference's Python-int keys ------------------------------
+    def row_of_key(self, key: int) -> np.ndarray:
+        boards, proc, code = self.explorer.unpack(key)
+        items = []
+        for s, board in enumerate(boards):
+            bb = board
+            while bb:
+                low = bb & -bb
+                items.append((low.bit_length() - 1, s, 1 if proc & low else 0))
+                bb ^= low
+        items.sort()
+        pb = int(self.explorer.round_robin)
+        cs = self.state_bits + pb
+        fld = np.array([(c << cs) | (st << pb) | (q & pb) for c, st, q in items], np.int64)
+        row = np.zeros(self.n_words, np.uint64)
+        _encode(fld, code, row, self.prm)
+        return row
+
+    def key_of_row(self, row: np.ndarray) -> int:
+        cells, sts, prs, code = _rows_to_modules(np.asarray(row, np.uint64), self.prm)
+        boards = [0] * self.explorer.n_states
+        proc = 0
+        for c, s, q in zip(cells.tolist(), sts.tolist(), prs.tolist(), strict=True):
+            boards[s] |= 1 << c
+            if q:
+                proc |= 1 << c
+        return self.explorer.pack(boards, proc, int(code))
+
+    # -- search ------------------------------------------------------------------------------
+    def explore(
+        self, max_states: int | None = None, progress: Callable[[dict], None] | None = None
+    ) -> Exploration:
+        """Breadth-first search from the start, compiled; split states are not expanded."""
+        t0 = time.perf_counter()
+        n = self.explorer.n_modules
+        w = self.n_words
+        limit = max_states if max_states is not None else 2**31 - 1
+        limit = min(limit, 2**31 - 1)
+        self.prm[P_LIMIT] = limit
+        cap = min(limit, 1 << 12) + 3 * n
+        ecap = 4 * cap
+        states = np.zeros((cap, w), np.uint64)
+        table = np.full(_pow2(4 * cap), -1, np.int64)
+        parent = np.empty(cap, np.int32)
+        via_cell = np.empty(cap, np.int16)  # frame cells < 2**15 (Explorer checks)
+        via_rule = np.empty(cap, np.int8)
+        via_exact = np.empty(cap, np.int8)
+        flags = np.zeros(cap, np.uint8)
+        edge_src = np.empty(ecap, np.int32)
+        edge_dst = np.empty(ecap, np.int32)
+        edge_dx = np.empty(ecap, np.int8)
+        edge_exact = np.empty(ecap, np.int8)
+        start = self.row_of_key(self.explorer.start_key())
+        states[0] = start
+        table = _rehash(states, 1, table.shape[0])
+        parent[0], via_cell[0], via_rule[0], via_exact[0], flags[0] = -1, -1, -1, 1, 0
+        ctr = np.array([1, 0, 0, 0, 0], np.int64)
+        complete = True
+        budget = 1 << 16
+        last = t0
+        while True:
+            status = _search(
+                self.prm, ctr, budget, states, table, parent, via_cell, via_rule, via_exact, flags,
+                edge_src, edge_dst, edge_dx, edge_exact, self.test_start, self.test_off,
+                self.test_mask, self.rule_off, self.rule_dx, self.rule_moves, self.rule_set, self.bases,
+            )  # fmt: skip
+            if status == _DONE:
+                break
+            if status == _BOUND:
+                complete = False
+                break
+            if status == _GROW:
+                ns, ne = int(ctr[0]), int(ctr[1])
+                if ns + 3 * n > states.shape[0]:
+                    grow = 2 if states.shape[0] < 1 << 23 else 1.5
+                    new_cap = min(int(grow * states.shape[0]), max(limit + 3 * n, states.shape[0] + 1))
+                    new_cap = max(new_cap, ns + 3 * n)
+                    states = _grown(states, new_cap, ns)
+                    parent, via_cell, via_rule, via_exact, flags = (
+                        _grown(a, new_cap, ns) for a in (parent, via_cell, via_rule, via_exact, flags)
+                    )
+                if ne + 3 * n > edge_dst.shape[0]:
+                    # doubling while small, then by half: a 5x4 run holds ~0.5G edges
+                    new_e = edge_dst.shape[0] * (2 if edge_dst.shape[0] < 1 << 26 else 1.5)
+                    new_e = int(new_e) + 3 * n
+                    edge_src, edge_dst, edge_dx, edge_exact = (
+                        _grown(a, new_e, ne) for a in (edge_src, edge_dst, edge_dx, edge_exact)
+                    )
+                if 2 * (ns + 3 * n) > table.shape[0]:
+                    table = None  # free before the bigger one is built
+                    table = _rehash(states, ns, _pow2(4 * (ns + 3 * n)))
+            now = time.perf_counter()
+            if progress is not None and now - last >= 1.0:
+                last = now
+                progress(
+                    {
+                        "states": int(ctr[0]),
+                        "transitions": int(ctr[1]),
+                        "frontier": int(ctr[0] - ctr[2]),
+                        "seconds": now - t0,
+                    }
+                )
+        ns, ne = int(ctr[0]), int(ctr[1])
+        held = sum(
+            a.nbytes
+            for a in (states, table, parent, via_cell, via_rule, via_exact, flags)
+            + (edge_src, edge_dst, edge_dx, edge_exact)
+        )
+        # Bytes per state: what the arrays hold per stored state and edge (their spare capacity
+        # is not counted, the hash table is, at its actual size).
+        used = ns * (8 * w + 4 + 2 + 1 + 1 + 1) + ne * (4 + 4 + 1 + 1) + table.nbytes
+        flags = flags[:ns]
+        seconds = time.perf_counter() - t0
+        return Exploration(
+            rules=self.explorer.rules,
+            shape=self.explorer.shape,
+            terrain=self.explorer.terrain,
+            scheduler=self.explorer.scheduler,
+            keys=KeyView(self, states[:ns]),
+            parent=parent[:ns],
+            via_cell=via_cell[:ns],
+            via_rule=via_rule[:ns],
+            edge_src=edge_src[:ne],
+            edge_dst=edge_dst[:ne],
+            edge_dx=edge_dx[:ne],
+            split_states=np.nonzero(flags & 1)[0],
+            deadlock_states=np.nonzero(flags & 2)[0],
+            complete=complete,
+            via_exact=via_exact[:ns],
+            edge_exact=edge_exact[:ne],
+            seconds=seconds,
+            bytes_per_state=used / max(1, ns),
+            expanded=int(ctr[3]),
+            info={"key_bytes": self.key_bytes, "held_bytes": held},
+        )
+
+
+class KeyView(Sequence):
+    """The packed rows seen as the reference's Python-int keys (converted on access)."""
+
+    def __init__(self, space: CompiledSpace, rows: np.ndarray) -> None:
+        self.space, self.rows = space, rows
+
+    def __len__(self) -> int:
+        return self.rows.shape[0]
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self.space.key_of_row(r) for r in self.rows[i]]
+        return self.space.key_of_row(self.rows[int(i)])
+
+    def __iter__(self) -> Iterator[int]:
+        for r in self.rows:
+            yield self.space.key_of_row(r)
+
+
+def _pow2(x: int) -> int:
+    return 1 << max(4, int(x - 1).bit_length())
+
+
+def _grown(a: np.ndarray, cap: int, used: int) -> np.ndarray:
+    out = np.zeros((cap, *a.shape[1:]), a.dtype) if a.ndim > 1 else np.empty(cap, a.dtype)
+    out[:used] = a[:used]
+    return out
