@@ -1,9 +1,11 @@
-"""The compiled RL step: a round of externally chosen actions, then the new observations.
+"""The compiled RL step: externally chosen actions executed, then the new observations.
 
-Every env view (ParallelEnv, AEC, VecEnv, RLlib) and the sync scheduler of
-:class:`ca_env.policies.PolicyRunner` execute actions through :func:`execute_round`: actions
-chosen on the round's opening state run in a fresh random order per world, and a move that is
-no longer legal at its turn is skipped (and counted).
+Schedule "round" (and "spaced"): :func:`execute_round` runs actions chosen on the round's
+opening state in a fresh random order per world; a move that is no longer legal at its turn is
+skipped (and counted). The env views and the sync scheduler of
+:class:`ca_env.policies.PolicyRunner` go through it. Schedule "turns" (the paper's):
+:func:`turns_step` executes the batch of turns :func:`select_turns` chose, in schedule order,
+and closes the round when every module has had its turn.
 """
 
 from __future__ import annotations
@@ -18,6 +20,23 @@ from ca_env.core.rng import rng_permute
 
 #: an empty move log, for steps that record none
 NO_LOG = np.zeros((1, 0, 4), dtype=np.int64)
+
+
+@nb.njit(inline="always")
+def decode_action(a, legal_bits, current_state, num_states):
+    """An env action -> (direction, new state or -1, 1 if the move was masked out).
+
+    Action ``a`` moves in direction ``a % 9`` and (with several states) takes state ``a // 9``;
+    a masked-out move becomes "stay" while its state change still applies."""
+    d = a % NUM_ACTIONS
+    s = -1
+    if num_states > 1:
+        s = a // NUM_ACTIONS
+        if s == current_state:
+            s = -1
+    if (legal_bits >> d) & 1 == 0:
+        return 0, s, 1
+    return d, s, 0
 
 
 @nb.njit(cache=True, inline="always")
@@ -45,24 +64,9 @@ def execute_actions(
     """One round of externally chosen (B, N) directions and new states for every world."""
     for b in nb.prange(pos.shape[0]):
         execute_round(
-            b,
-            cells,
-            pos,
-            state,
-            x0,
-            y0,
-            rng,
-            stats,
-            log,
-            actions[b],
-            new_states[b],
-            tmap,
-            tx0,
-            ty0,
-            rx,
-            ry,
-            check_conn,
-        )
+            b, cells, pos, state, x0, y0, rng, stats, log, actions[b], new_states[b],
+            tmap, tx0, ty0, rx, ry, check_conn,
+        )  # fmt: skip
 
 
 @nb.njit(inline="always")
@@ -77,18 +81,10 @@ def _round_of_world(
     new_states = np.empty(n, dtype=np.int64)
     masked_out = 0
     for i in range(n):
-        a = actions[b, i]
-        d = a % NUM_ACTIONS
-        s = -1
-        if num_states > 1:
-            s = a // NUM_ACTIONS
-            if s == state[b, i]:
-                s = -1
-        if (legal[b, i] >> d) & 1 == 0:
-            d = 0
-            masked_out += 1
+        d, s, masked = decode_action(actions[b, i], legal[b, i], state[b, i], num_states)
         directions[i] = d
         new_states[i] = s
+        masked_out += masked
     illegal[b] = masked_out
     before[b, 0] = stats[b, K.S_SUM_X]
     before[b, 1] = stats[b, K.S_SKIPPED]
@@ -207,18 +203,10 @@ def turns_step(
         masked_out = 0
         for t in range(start, start + count):
             i = turn_order[b, t]
-            a = actions[b, i]
-            d = a % NUM_ACTIONS
-            s = -1
-            if num_states > 1:
-                s = a // NUM_ACTIONS
-                if s == state[b, i]:
-                    s = -1
-            if (legal[b, i] >> d) & 1 == 0:
-                d = 0
-                masked_out += 1
+            d, s, masked = decode_action(actions[b, i], legal[b, i], state[b, i], num_states)
             directions[i] = d
             new_states[i] = s
+            masked_out += masked
         illegal[b] = masked_out
         K.execute_in_order(
             cells, pos, state, stats, x0, y0, b, turn_order[b, start : start + count], directions,

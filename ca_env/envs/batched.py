@@ -119,7 +119,10 @@ class LatticeBatch:
         return obs, mask, legal
 
     def allowed_moves(self) -> np.ndarray | None:
-        """(B, N) 9-bit masks the schedule and the shield allow now (None: no restriction)."""
+        """(B, N) 9-bit masks the schedule and the shield allow now (None: no restriction).
+
+        Under ``schedule="spaced"`` each call draws the round's class of movers, so it is called
+        once per observation (by :meth:`observe` and :meth:`step`)."""
         cfg, w = self.config, self.world
         if cfg.shield == "none" and cfg.schedule == "round":
             return None
