@@ -1,0 +1,480 @@
+"""One module as an actor: its own state, a mailbox, and the turn protocol.
+
+A turn (``docs/runtime.md`` has the diagram):
+
+1. **sense** -- flood ``SENSE`` over face neighbours inside the window; every module reached
+   answers ``REPORT`` with its id, place, state, turn count and 8-cell sensing. The flood
+   ends by a time-out (a module cannot know how many will answer).
+2. **synchronize** (optional, on by default) -- if a module in the window has done fewer turns
+   than this one, ``WATCH`` it and wait for its ``TICK``: neighbouring turn counts never differ
+   by more than one, which is what random round-robin guarantees and full asynchrony lacks.
+3. **match** the rule set on the view it was told; no match ends the turn.
+4. **lock** every module of the window (itself included) in increasing id order, each
+   ``LOCK_GRANT`` a lease that carries the owner's current state; re-match on the locked
+   view (a module seen but not locked aborts the turn).
+5. **act** -- a corner move asks the pivot (``HELP_REQ``), which actuates through the physics;
+   a slide asks the two surface modules (``SUPPORT_REQ``) and then slides; a state change just
+   happens (its neighbours are locked, so none reads it half-way).
+6. **release** (``UNLOCK``), count the turn, answer waiting watchers, sleep a random time.
+
+Every wait has a time-out, so a crashed module or a lost message costs time, never a
+deadlock; a module that times out repeatedly is suspected dead and left out of locks and
+synchronization (it is still a body in the lattice).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from ca_env.core.geometry import EMPTY, MODULE, OBSTACLE
+from ca_env.runtime import protocol as P
+from ca_env.runtime.physics import FACES, MOORE, STEP
+
+if TYPE_CHECKING:
+    from ca_env.runtime.runner import Runtime
+
+UNKNOWN = -2  # a cell no reached module senses: it holds no reached module (empty or obstacle)
+UNSEEN_MODULE = -1  # a body is sensed there but did not report (its state is unknown)
+
+IDLE, SENSING, WAITING, LOCKING, ACTING = range(5)
+
+
+def match_first(compiled: list, category_at) -> int:
+    """First rule whose tests all hold on a partial view (see UNKNOWN / UNSEEN_MODULE)."""
+    for k, tests in enumerate(compiled):
+        for dx, dy, ok, unknown_ok in tests:
+            c = category_at(dx, dy)
+            if c == UNKNOWN:
+                if not unknown_ok:
+                    break
+            elif c not in ok:
+                break
+        else:
+            return k
+    return -1
+
+
+def compile_rules(rules) -> list:
+    """Per rule: (dx, dy, allowed categories, whether an unobserved cell passes)."""
+    out = []
+    for rule in rules.rules:
+        out.append(
+            [(dx, dy, ok, EMPTY in ok and OBSTACLE in ok) for (dx, dy), ok in sorted(rule.cells.items())]
+        )
+    return out
+
+
+class Module:
+    """An actor. It reads nothing global: only its mailbox, its own sensors and its odometry."""
+
+    __slots__ = (
+        "rt",
+        "id",
+        "pos",
+        "state",
+        "turns",
+        "phase",
+        "q",
+        "reports",
+        "last_seen",
+        "watchers",
+        "pending_watch",
+        "holder",
+        "queue",
+        "req",
+        "lockset",
+        "idx",
+        "granted",
+        "rule",
+        "acks",
+        "crashed",
+        "suspects",
+        "strikes",
+        "receive",
+    )
+
+    def __init__(self, rt: Runtime, ident: int, pos: tuple[int, int], state: int) -> None:
+        self.rt = rt
+        self.id = ident
+        self.pos = pos
+        self.state = state
+        self.turns = 0
+        self.phase = IDLE
+        self.q = 0  # query number of the current sense flood
+        self.reports: dict[int, tuple] = {}
+        self.last_seen: dict[int, int] = {}  # origin -> last query forwarded
+        self.watchers: list[tuple[int, int, int, int]] = []  # (origin, query, turns wanted, hops)
+        self.pending_watch: set[int] = set()
+        self.holder: tuple[int, int] | None = None  # (module, request) holding my lock
+        self.queue: list[tuple[int, int]] = []
+        self.req = 0
+        self.lockset: list[int] = []
+        self.idx = 0
+        self.granted: dict[int, tuple] = {}
+        self.rule = -1
+        self.acks: set[int] = set()
+        self.crashed = False
+        self.suspects: dict[int, tuple[float, tuple[int, int]]] = {}  # id -> (until, last place)
+        self.strikes: dict[int, int] = {}
+        handlers = (
+            self._on_sense,
+            self._on_report,
+            self._on_watch,
+            self._on_tick,
+            self._on_lock_req,
+            self._on_lock_grant,
+            self._on_unlock,
+            self._on_help_req,
+            self._on_help_done,
+            self._on_support_req,
+            self._on_support_ack,
+        )
+
+        def receive(msg: tuple) -> None:
+            if not self.crashed:
+                handlers[msg[0]](msg)
+
+        self.receive = receive
+
+    # -- sending ---------------------------------------------------------------------------
+    def _hops(self, other: tuple[int, int]) -> int:
+        return abs(other[0] - self.pos[0]) + abs(other[1] - self.pos[1])
+
+    def _send(self, to: int, msg: tuple, hops: int) -> None:
+        if to == self.id:  # a module's own lock: no message
+            self.rt.loop.call_later(0.0, self.receive, msg)
+        else:
+            self.rt.loop.send(self.rt.modules[to].receive, msg, hops)
+
+    def _in_window(self, origin: tuple[int, int], x: int, y: int, margin: int = 0) -> bool:
+        wx, wy = self.rt.window
+        return abs(x - origin[0]) <= wx + margin and abs(y - origin[1]) <= wy + margin
+
+    def _forward(self, origin: int, q: int, oxy: tuple[int, int], hops: int, skip: int) -> None:
+        at = self.rt.physics.at  # the face connectors: who is docked on each face (local sensing)
+        margin = self.rt.cfg.relay_margin
+        x, y = self.pos
+        for fx, fy in FACES:
+            n = at.get((x + fx, y + fy))
+            if n is not None and n != skip and n != origin and self._in_window(oxy, x + fx, y + fy, margin):
+                self.rt.loop.send(self.rt.modules[n].receive, (P.SENSE, self.id, origin, q, oxy, hops + 1))
+
+    # -- 1. sense ----------------------------------------------------------------------------
+    def wake(self) -> None:
+        if self.crashed or self.phase != IDLE:
+            return
+        self._start_sense()
+
+    def _start_sense(self) -> None:
+        self.q += 1
+        self.phase = SENSING
+        self.reports = {self.id: (self.pos, self.state, self.turns, self.rt.physics.sense(self.id), 0)}
+        self.last_seen[self.id] = self.q
+        self._forward(self.id, self.q, self.pos, 0, -1)
+        self.rt.loop.call_later(self.rt.cfg.sense_timeout, self._sense_done, self.q)
+
+    def _on_sense(self, msg: tuple) -> None:
+        _, src, origin, q, oxy, hops = msg
+        if self.last_seen.get(origin, -1) >= q:
+            return
+        self.last_seen[origin] = q
+        if self._in_window(oxy, *self.pos):  # modules in the relay margin only pass the flood on
+            sensed = self.rt.physics.sense(self.id)
+            report = (P.REPORT, self.id, q, self.pos, self.state, self.turns, sensed, hops)
+            self._send(origin, report, hops)  # relayed back along the way it came
+        self._forward(origin, q, oxy, hops, src)
+
+    def _on_report(self, msg: tuple) -> None:
+        _, src, q, xy, state, turns, sensed, hops = msg
+        if self.phase == SENSING and q == self.q:
+            self.reports[src] = (xy, state, turns, sensed, hops)
+
+    def _view(self, entries: dict[int, tuple]):
+        """``category_at(dx, dy)`` on what ``entries`` (id -> (xy, state, ..., sensed, ...)) said."""
+        x0, y0 = self.pos
+        cats: dict[tuple[int, int], int] = {}
+        single_state = self.rt.rules.num_states == 1
+        for xy, state, *_rest in entries.values():
+            cats[(xy[0] - x0, xy[1] - y0)] = MODULE + state
+        for xy, _state, *rest in entries.values():
+            sensed = rest[-2] if len(rest) == 3 else rest[-1]
+            for (mx, my), c in zip(MOORE, sensed, strict=True):
+                off = (xy[0] + mx - x0, xy[1] + my - y0)
+                if off in cats:
+                    continue
+                if c >= MODULE:
+                    cats[off] = MODULE if single_state else UNSEEN_MODULE
+                else:
+                    cats[off] = c
+        return lambda dx, dy: cats.get((dx, dy), UNKNOWN), cats
+
+    def _sense_done(self, q: int) -> None:
+        if q != self.q or self.phase != SENSING:
+            return
+        rt = self.rt
+        now = rt.loop.now
+        # -- 2. synchronize: wait for any neighbour that is a turn behind
+        if rt.cfg.sync:
+            sx, sy = rt.window
+            lag = [
+                j
+                for j, (xy, _s, turns, _sn, _h) in self.reports.items()
+                if turns < self.turns
+                and abs(xy[0] - self.pos[0]) <= sx
+                and abs(xy[1] - self.pos[1]) <= sy
+                and not self._suspected(j, now)
+            ]
+            if lag:
+                self.phase = WAITING
+                self.pending_watch = set(lag)
+                for j in lag:
+                    hops = self.reports[j][4]
+                    self._send(j, (P.WATCH, self.id, self.q, self.turns, hops), hops)
+                rt.loop.call_later(rt.cfg.watch_timeout, self._watch_timeout, self.q)
+                return
+        # -- 3. match
+        category_at, _ = self._view(self.reports)
+        k = match_first(rt.compiled, category_at)
+        if k < 0 or (rt.rules.rules[k].move == 0 and rt.rules.rules[k].set_state < 0):
+            self._finish()
+            return
+        # -- 4. lock the window, in increasing id order
+        self.rule = k
+        self.req += 1
+        self.lockset = sorted(j for j in self.reports if j == self.id or not self._suspected(j, now))
+        self.idx = 0
+        self.granted = {}
+        self.phase = LOCKING
+        self._acquire_next()
+
+    def _suspected(self, j: int, now: float) -> bool:
+        s = self.suspects.get(j)
+        return s is not None and s[0] > now
+
+    def _suspect(self, j: int, xy: tuple[int, int]) -> None:
+        self.suspects[j] = (self.rt.loop.now + self.rt.cfg.suspect_time, xy)
+        self.rt.stats["suspicions"] += 1
+
+    # -- 2'. the synchronizer ------------------------------------------------------------------
+    def _on_watch(self, msg: tuple) -> None:
+        _, src, q, wanted, hops = msg
+        if self.turns >= wanted:
+            self._send(src, (P.TICK, self.id, q, self.turns), hops)
+        else:
+            self.watchers.append((src, q, wanted, hops))
+
+    def _on_tick(self, msg: tuple) -> None:
+        _, src, q, _turns = msg
+        if self.phase == WAITING and q == self.q:
+            self.pending_watch.discard(src)
+            if not self.pending_watch:
+                self._start_sense()
+
+    def _watch_timeout(self, q: int) -> None:
+        if self.phase == WAITING and q == self.q:
+            self.rt.stats["watch_timeouts"] += 1
+            for j in self.pending_watch:
+                self._suspect(j, self.reports[j][0])
+            self._start_sense()
+
+    # -- 4. locks (owner side) -------------------------------------------------------------
+    def _on_lock_req(self, msg: tuple) -> None:
+        _, src, req, hops = msg
+        if self.holder is None:
+            self._grant(src, req, hops)
+        else:
+            self.queue.append((src, req, hops))
+            self.rt.stats["lock_waits"] += 1
+
+    def _grant(self, holder: int, req: int, hops: int) -> None:
+        self.holder = (holder, req)
+        self.rt.loop.call_later(self.rt.cfg.lease, self._lease_expired, holder, req)
+        grant = (P.LOCK_GRANT, self.id, req, self.pos, self.state, self.rt.physics.sense(self.id))
+        self._send(holder, grant, hops)
+
+    def _on_unlock(self, msg: tuple) -> None:
+        _, src, req = msg
+        if self.holder == (src, req):
+            self._release_own()
+        else:
+            self.queue = [e for e in self.queue if (e[0], e[1]) != (src, req)]
+
+    def _release_own(self) -> None:
+        self.holder = None
+        if self.queue:
+            self._grant(*self.queue.pop(0))
+
+    def _lease_expired(self, holder: int, req: int) -> None:
+        if self.holder == (holder, req) and not self.crashed:
+            self.rt.stats["lease_expiries"] += 1
+            self._release_own()
+
+    # -- 4. locks (requester side) -----------------------------------------------------------
+    def _acquire_next(self) -> None:
+        if self.idx == len(self.lockset):
+            self._all_locked()
+            return
+        j = self.lockset[self.idx]
+        hops = self.reports[j][4] if j in self.reports else 1
+        self._send(j, (P.LOCK_REQ, self.id, self.req, hops), hops)
+        self.rt.loop.call_later(self.rt.cfg.lock_timeout, self._lock_timeout, self.req, self.idx)
+
+    def _on_lock_grant(self, msg: tuple) -> None:
+        _, src, req, xy, state, sensed = msg
+        if self.phase != LOCKING or req != self.req or self.lockset[self.idx] != src:
+            # a grant for an abandoned request: hand it straight back
+            self._send(src, (P.UNLOCK, self.id, req), self._hops(xy))
+            return
+        self.granted[src] = (xy, state, sensed)
+        self.strikes.pop(src, None)
+        self.idx += 1
+        self._acquire_next()
+
+    def _lock_timeout(self, req: int, idx: int) -> None:
+        if self.phase != LOCKING or req != self.req or self.idx != idx:
+            return
+        rt = self.rt
+        rt.stats["lock_timeouts"] += 1
+        j = self.lockset[idx]
+        self.strikes[j] = self.strikes.get(j, 0) + 1
+        if self.strikes[j] >= rt.cfg.strikes:
+            self._suspect(j, self.reports[j][0])
+            self.strikes.pop(j)
+        # give up this turn: return what is held, cancel the pending request, back off
+        self._send(j, (P.UNLOCK, self.id, req), self.reports[j][4] if j in self.reports else 1)
+        self._release_all()
+        self._finish(aborted=True)
+
+    def _release_all(self) -> None:
+        for j, (xy, _s, _sn) in self.granted.items():
+            self._send(j, (P.UNLOCK, self.id, self.req), self._hops(xy))
+        self.granted = {}
+
+    def _all_locked(self) -> None:
+        rt = self.rt
+        category_at, cats = self._view(self.granted)
+        # a body inside the lock window that is neither locked nor a suspected-dead module
+        wx, wy = rt.window
+        dead = {(xy[0] - self.pos[0], xy[1] - self.pos[1]) for until, xy in self.suspects.values()}
+        locked = {(xy[0] - self.pos[0], xy[1] - self.pos[1]) for xy, _s, _sn in self.granted.values()}
+        for (dx, dy), c in cats.items():
+            if (
+                (c >= MODULE or c == UNSEEN_MODULE)
+                and abs(dx) <= wx
+                and abs(dy) <= wy
+                and (dx, dy) not in locked
+                and (dx, dy) not in dead
+            ):
+                rt.stats["intruders"] += 1
+                self._release_all()
+                self._finish(aborted=True)
+                return
+        k = match_first(rt.compiled, category_at)
+        if k != self.rule:
+            rt.stats["stale_views"] += 1
+        rule = rt.rules.rules[k] if k >= 0 else None
+        if rule is None or (rule.move == 0 and rule.set_state < 0):
+            self._release_all()
+            self._finish()
+            return
+        self.rule = k
+        self.phase = ACTING
+        d = rule.move
+        if d == 0:  # a state change, made while every neighbour that could read it is locked
+            rt.physics.set_state(self.id, rule.set_state)
+            self.state = rule.set_state
+            rt.record(self, k)
+            self._release_all()
+            self._finish()
+            return
+        dx, dy = STEP[d]
+        ids = {(xy[0] - self.pos[0], xy[1] - self.pos[1]): j for j, (xy, _s, _sn) in self.granted.items()}
+        if dx and dy:  # -- 5. a corner: the pivot actuates
+            pivot = None
+            for (ax, ay), (bx, by) in (((dx, 0), (0, dy)), ((0, dy), (dx, 0))):
+                if (ax, ay) in ids and category_at(bx, by) == EMPTY:
+                    pivot = ids[(ax, ay)]
+                    break
+            if pivot is None:
+                rt.stats["no_helper"] += 1
+                self._release_all()
+                self._finish(aborted=True)
+                return
+            self.acks = {pivot}
+            self._send(pivot, (P.HELP_REQ, self.id, self.req, d), 1)
+        else:  # -- 5. a slide: the surface modules confirm
+            perp = ((1, 0), (-1, 0)) if dx == 0 else ((0, 1), (0, -1))
+            pair = None
+            for nx, ny in perp:
+                if (nx, ny) in ids and (dx + nx, dy + ny) in ids:
+                    pair = (ids[(nx, ny)], ids[(dx + nx, dy + ny)])
+                    break
+            if pair is None:
+                rt.stats["no_helper"] += 1
+                self._release_all()
+                self._finish(aborted=True)
+                return
+            self.acks = set(pair)
+            for j in pair:
+                self._send(j, (P.SUPPORT_REQ, self.id, self.req), self._hops(self.granted[j][0]))
+        rt.loop.call_later(rt.cfg.lock_timeout, self._act_timeout, self.req)
+
+    # -- 5. acting ------------------------------------------------------------------------
+    def _on_help_req(self, msg: tuple) -> None:
+        _, src, req, d = msg
+        ok = self.rt.physics.move(src, d, actuator=self.id)
+        self._send(src, (P.HELP_DONE, self.id, req, ok), 1)
+
+    def _on_help_done(self, msg: tuple) -> None:
+        _, src, req, ok = msg
+        if self.phase == ACTING and req == self.req and src in self.acks:
+            self._moved(ok)
+
+    def _on_support_req(self, msg: tuple) -> None:
+        _, src, req = msg
+        self._send(src, (P.SUPPORT_ACK, self.id, req), 1)
+
+    def _on_support_ack(self, msg: tuple) -> None:
+        _, src, req = msg
+        if self.phase == ACTING and req == self.req:
+            self.acks.discard(src)
+            if not self.acks:
+                rule = self.rt.rules.rules[self.rule]
+                self._moved(self.rt.physics.move(self.id, rule.move))
+
+    def _act_timeout(self, req: int) -> None:
+        if self.phase == ACTING and req == self.req:
+            self.rt.stats["act_timeouts"] += 1
+            # the actuator's encoder says whether the helper moved us before its answer was lost
+            self._moved(self.rt.physics.pos[self.id] != self.pos)
+
+    def _moved(self, ok: bool) -> None:
+        rt = self.rt
+        rule = rt.rules.rules[self.rule]
+        if ok:
+            self.pos = rt.physics.pos[self.id]
+            if rule.set_state >= 0:
+                rt.physics.set_state(self.id, rule.set_state)
+                self.state = rule.set_state
+            rt.record(self, self.rule)
+        self._release_all()
+        self._finish()
+
+    # -- 6. end of turn ---------------------------------------------------------------------
+    def _finish(self, aborted: bool = False) -> None:
+        rt = self.rt
+        self.phase = IDLE
+        if aborted:
+            rt.stats["aborted_turns"] += 1
+            rt.next_wake(self, backoff=True)
+            return
+        self.turns += 1
+        if self.watchers:
+            keep = []
+            for origin, q, wanted, hops in self.watchers:
+                if self.turns >= wanted:
+                    self._send(origin, (P.TICK, self.id, q, self.turns), hops)
+                else:
+                    keep.append((origin, q, wanted, hops))
+            self.watchers = keep
+        rt.turn_done(self)

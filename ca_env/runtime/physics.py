@@ -1,0 +1,127 @@
+"""The runtime's physics: the one arbiter of what a move does to the world.
+
+Modules never read this lattice; they reach it only through local sensing (their own 8
+surrounding cells) and through actuation (``move``), and ``move`` enforces the same legal
+moves as the core (``tests/test_runtime.py`` checks it against ``ca_env.core.kernels``).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
+from ca_env.terrain import Terrain
+
+Cell = tuple[int, int]
+STEP: tuple[tuple[int, int], ...] = tuple((int(dx), int(dy)) for dx, dy in DIRECTIONS)
+FACES: tuple[Cell, ...] = ((0, 1), (1, 0), (0, -1), (-1, 0))
+MOORE: tuple[Cell, ...] = tuple((dx, dy) for dy in (1, 0, -1) for dx in (-1, 0, 1) if (dx, dy) != (0, 0))
+
+
+class Physics:
+    """A 2D lattice of modules on a terrain: positions, states, legal moves, connectivity."""
+
+    def __init__(self, terrain: Terrain, positions: list[Cell], states: list[int]) -> None:
+        self.terrain = terrain
+        self.pos = list(positions)  # module id -> (x, y)
+        self.state = list(states)  # module id -> state
+        self.at: dict[Cell, int] = {p: i for i, p in enumerate(self.pos)}  # (x, y) -> module id
+        if len(self.at) != len(self.pos):
+            raise ValueError("two modules share a cell")
+        self._solid: dict[Cell, bool] = {}  # memo of terrain.is_obstacle (the terrain is static)
+        self.moves = 0
+        self.rejected = 0
+        self.state_changes = 0
+
+    @classmethod
+    def block(cls, terrain: Terrain, width: int, height: int, initial_state: int) -> Physics:
+        """The core's start block: id = y*W + x, south-west module at (0, 0)."""
+        positions = [(x, y) for y in range(height) for x in range(width)]
+        return cls(terrain, positions, [initial_state] * len(positions))
+
+    def category(self, x: int, y: int) -> int:
+        m = self.at.get((x, y))
+        if m is not None:
+            return MODULE + self.state[m]
+        solid = self._solid.get((x, y))
+        if solid is None:
+            solid = self._solid[(x, y)] = bool(self.terrain.is_obstacle(x, y))
+        return OBSTACLE if solid else EMPTY
+
+    def sense(self, module: int) -> tuple[int, ...]:
+        """What a module's own sensors see: the categories of its 8 surrounding cells (MOORE order),
+        reduced to empty / obstacle / module (sensors see bodies, not states)."""
+        x, y = self.pos[module]
+        out = []
+        for dx, dy in MOORE:
+            c = self.category(x + dx, y + dy)
+            out.append(MODULE if c >= MODULE else c)
+        return tuple(out)
+
+    def legal(self, module: int, d: int) -> bool:
+        """The three motion primitives of rules.md, read literally (as tests/reference_sim.py)."""
+        if d == 0:
+            return True
+        x, y = self.pos[module]
+        dx, dy = STEP[d]
+
+        def mod(ax: int, ay: int) -> bool:
+            return self.category(x + ax, y + ay) >= MODULE
+
+        def empty(ax: int, ay: int) -> bool:
+            return self.category(x + ax, y + ay) == EMPTY
+
+        if not empty(dx, dy):
+            return False
+        if dx == 0 or dy == 0:
+            perp = ((1, 0), (-1, 0)) if dx == 0 else ((0, 1), (0, -1))
+            return any(mod(nx, ny) and mod(dx + nx, dy + ny) for nx, ny in perp)
+        return (mod(dx, 0) and empty(0, dy)) or (mod(0, dy) and empty(dx, 0))
+
+    def pivots(self, module: int, d: int) -> list[int]:
+        """Modules that can actuate corner move ``d`` of ``module`` (pivot at p+a, p+b empty)."""
+        x, y = self.pos[module]
+        dx, dy = STEP[d]
+        out = []
+        for (ax, ay), (bx, by) in (((dx, 0), (0, dy)), ((0, dy), (dx, 0))):
+            m = self.at.get((x + ax, y + ay))
+            if m is not None and self.category(x + bx, y + by) == EMPTY:
+                out.append(m)
+        return out
+
+    def move(self, module: int, d: int, actuator: int | None = None) -> bool:
+        """Apply move ``d`` if legal (and, for a corner move, if ``actuator`` is a pivot)."""
+        if not self.legal(module, d):
+            self.rejected += 1
+            return False
+        dx, dy = STEP[d]
+        if dx and dy and actuator is not None and actuator not in self.pivots(module, d):
+            self.rejected += 1
+            return False
+        x, y = self.pos[module]
+        del self.at[(x, y)]
+        self.pos[module] = (x + dx, y + dy)
+        self.at[self.pos[module]] = module
+        self.moves += 1
+        return True
+
+    def set_state(self, module: int, s: int) -> None:
+        self.state[module] = s
+        self.state_changes += 1
+
+    def components(self, members: list[int] | None = None) -> int:
+        """Face-connected pieces among ``members`` (every module by default)."""
+        ids = range(len(self.pos)) if members is None else members
+        todo = {self.pos[i] for i in ids}
+        pieces = 0
+        while todo:
+            pieces += 1
+            queue = deque([todo.pop()])
+            while queue:
+                x, y = queue.popleft()
+                for fx, fy in FACES:
+                    n = (x + fx, y + fy)
+                    if n in todo:
+                        todo.remove(n)
+                        queue.append(n)
+        return pieces
