@@ -50,10 +50,17 @@ def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gif", metavar="PATH", help="write an animation of the run")
     p.add_argument("--gif-frames", type=_positive("--gif-frames"), default=150, help="most frames in the GIF")
     p.add_argument("--ascii", action="store_true", help="print the final state as text")
+    from ca_env.runtime.cli import add_runtime_arguments
+
+    add_runtime_arguments(p)
     p.set_defaults(handler=cmd_simulate)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    if args.runtime == "messages":
+        from ca_env.runtime.cli import simulate_messages
+
+        return simulate_messages(args)
     from ca_env.core.simulator import Simulator
     from ca_env.render import frame_ranges, render_ascii, render_rgb, save_gif
 

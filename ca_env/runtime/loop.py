@@ -14,15 +14,18 @@ import random
 from collections.abc import Callable
 from typing import Any
 
+from ca_env.runtime.protocol import PLAN
+
 
 class EventLoop:
     """Virtual-time event loop. ``delay_mean`` is the mean per-hop message delay (exponential)."""
 
-    def __init__(self, seed: int, delay_mean: float = 1.0, loss: float = 0.0) -> None:
+    def __init__(self, seed: int, delay_mean: float = 1.0, loss: float = 0.0, hop_cost: int = 1) -> None:
         self.rng = random.Random(seed)
         self.now = 0.0
         self.delay_mean = delay_mean
         self.loss = loss
+        self.hop_cost = hop_cost  # module messages per hop (2 between meta-module cells)
         self._heap: list[tuple[float, int, Callable[..., Any], tuple]] = []
         self._seq = 0
         self.messages = 0  # hops sent, lost ones included
@@ -45,9 +48,13 @@ class EventLoop:
         own random delay; a lost hop loses the message. Relaying modules only forward, so the
         relay is delivered as one event at the sum of its hop delays."""
         hops = max(1, hops)
-        self.messages += hops
+        if msg[0] >= PLAN:  # the meta-module cell protocol: hops are module hops already
+            cost = hops
+        else:
+            cost = hops * self.hop_cost
+        self.messages += cost
         kind = msg[0]
-        self.by_kind[kind] = self.by_kind.get(kind, 0) + hops
+        self.by_kind[kind] = self.by_kind.get(kind, 0) + cost
         rng = self.rng
         if self.loss > 0.0:
             for _ in range(hops):

@@ -155,8 +155,9 @@ class Module:
         margin = self.rt.cfg.relay_margin
         x, y = self.pos
         for fx, fy in FACES:
-            n = at.get((x + fx, y + fy))
-            if n is not None and n != skip and n != origin and self._in_window(oxy, x + fx, y + fy, margin):
+            nx, ny = x + fx, y + fy
+            n = at.get((nx, ny))
+            if n is not None and n != skip and n != origin and self._in_window(oxy, nx, ny, margin):
                 self.rt.loop.send(self.rt.modules[n].receive, (P.SENSE, self.id, origin, q, oxy, hops + 1))
 
     # -- 1. sense ----------------------------------------------------------------------------
@@ -233,19 +234,46 @@ class Module:
                 rt.loop.call_later(rt.cfg.watch_timeout, self._watch_timeout, self.q)
                 return
         # -- 3. match
-        category_at, _ = self._view(self.reports)
+        category_at, cats = self._view(self.reports)
         k = match_first(rt.compiled, category_at)
         if k < 0 or (rt.rules.rules[k].move == 0 and rt.rules.rules[k].set_state < 0):
             self._finish()
             return
-        # -- 4. lock the window, in increasing id order
+        # -- 4. lock the cells the rule tested, with their owners, in increasing id order
+        ids = {(xy[0] - self.pos[0], xy[1] - self.pos[1]): j for j, (xy, *_r) in self.reports.items()}
+        need = self._owners(k, cats, ids, now)
+        if need is None:
+            rt.stats["intruders"] += 1
+            self._finish(aborted=True)
+            return
         self.rule = k
         self.req += 1
-        self.lockset = sorted(j for j in self.reports if j == self.id or not self._suspected(j, now))
+        self.lockset = sorted(need)
         self.idx = 0
         self.granted = {}
         self.phase = LOCKING
         self._acquire_next()
+
+    def _owners(self, k: int, cats: dict, ids: dict, now: float) -> set[int] | None:
+        """The modules to lock for rule k: the occupant of every tested cell, and for a tested
+        cell with no module every module that could move into it (its 3x3); None when one of
+        them is a body whose id is unknown (a module that did not report)."""
+        dead = {xy for until, xy in self.suspects.values() if until > now}
+        x0, y0 = self.pos
+        need = {self.id}
+        for dx, dy in self.rt.tested[k]:
+            if (dx, dy) in ids:
+                cells = ((dx, dy),)
+            else:
+                cells = tuple((dx + mx, dy + my) for mx, my in MOORE)
+            for c in cells:
+                j = ids.get(c)
+                if j is not None:
+                    if not self._suspected(j, now):
+                        need.add(j)
+                elif cats.get(c, UNKNOWN) in (UNSEEN_MODULE, MODULE) and (c[0] + x0, c[1] + y0) not in dead:
+                    return None
+        return need
 
     def _suspected(self, j: int, now: float) -> bool:
         s = self.suspects.get(j)
@@ -266,6 +294,7 @@ class Module:
     def _on_tick(self, msg: tuple) -> None:
         _, src, q, _turns = msg
         if self.phase == WAITING and q == self.q:
+            self.strikes.pop(src, None)
             self.pending_watch.discard(src)
             if not self.pending_watch:
                 self._start_sense()
@@ -274,7 +303,10 @@ class Module:
         if self.phase == WAITING and q == self.q:
             self.rt.stats["watch_timeouts"] += 1
             for j in self.pending_watch:
-                self._suspect(j, self.reports[j][0])
+                self.strikes[j] = self.strikes.get(j, 0) + 1
+                if self.strikes[j] >= self.rt.cfg.strikes:
+                    self._suspect(j, self.reports[j][0])
+                    self.strikes.pop(j)
             self._start_sense()
 
     # -- 4. locks (owner side) -------------------------------------------------------------
@@ -352,23 +384,19 @@ class Module:
 
     def _all_locked(self) -> None:
         rt = self.rt
-        category_at, cats = self._view(self.granted)
-        # a body inside the lock window that is neither locked nor a suspected-dead module
-        wx, wy = rt.window
-        dead = {(xy[0] - self.pos[0], xy[1] - self.pos[1]) for until, xy in self.suspects.values()}
-        locked = {(xy[0] - self.pos[0], xy[1] - self.pos[1]) for xy, _s, _sn in self.granted.values()}
-        for (dx, dy), c in cats.items():
-            if (
-                (c >= MODULE or c == UNSEEN_MODULE)
-                and abs(dx) <= wx
-                and abs(dy) <= wy
-                and (dx, dy) not in locked
-                and (dx, dy) not in dead
-            ):
-                rt.stats["intruders"] += 1
-                self._release_all()
-                self._finish(aborted=True)
-                return
+        # the locked modules' own word overrides what the flood said about them
+        merged = {j: e for j, e in self.reports.items() if j not in self.granted}
+        moved_away = {xy for xy, _s, _sn in self.granted.values()}
+        merged = {j: e for j, e in merged.items() if e[0] not in moved_away}
+        merged.update({j: (xy, st, 0, sn, 0) for j, (xy, st, sn) in self.granted.items()})
+        category_at, cats = self._view(merged)
+        ids = {(xy[0] - self.pos[0], xy[1] - self.pos[1]): j for j, (xy, *_r) in merged.items()}
+        need = self._owners(self.rule, cats, ids, rt.loop.now)
+        if need is None or not need <= set(self.granted):
+            rt.stats["intruders"] += 1  # the neighbourhood changed before it was locked
+            self._release_all()
+            self._finish(aborted=True)
+            return
         k = match_first(rt.compiled, category_at)
         if k != self.rule:
             rt.stats["stale_views"] += 1
@@ -401,7 +429,12 @@ class Module:
                 self._finish(aborted=True)
                 return
             self.acks = {pivot}
-            self._send(pivot, (P.HELP_REQ, self.id, self.req, d), 1)
+            req = self.req
+            help_req = (P.HELP_REQ, self.id, req, d)
+            if rt.meta is not None:  # the cell's own modules get ready first
+                rt.meta.coordinate(self, "corner", lambda: self._send(pivot, help_req, 1))
+            else:
+                self._send(pivot, help_req, 1)
         else:  # -- 5. a slide: the surface modules confirm
             perp = ((1, 0), (-1, 0)) if dx == 0 else ((0, 1), (0, -1))
             pair = None
@@ -415,8 +448,16 @@ class Module:
                 self._finish(aborted=True)
                 return
             self.acks = set(pair)
-            for j in pair:
-                self._send(j, (P.SUPPORT_REQ, self.id, self.req), self._hops(self.granted[j][0]))
+            req = self.req
+
+            def ask() -> None:
+                for j in pair:
+                    self._send(j, (P.SUPPORT_REQ, self.id, req), self._hops(self.granted[j][0]))
+
+            if rt.meta is not None:
+                rt.meta.coordinate(self, "slide", ask)
+            else:
+                ask()
         rt.loop.call_later(rt.cfg.lock_timeout, self._act_timeout, self.req)
 
     # -- 5. acting ------------------------------------------------------------------------

@@ -12,6 +12,7 @@ from ca_env.core.rng import PyRng, seed_states
 from ca_env.rulelang import RuleSet, load_rules
 from ca_env.runtime import protocol as P
 from ca_env.runtime.loop import EventLoop
+from ca_env.runtime.meta import HOPS_PER_CELL_HOP, MODULES_PER_CELL, MetaCells
 from ca_env.runtime.module import Module, compile_rules
 from ca_env.runtime.physics import Physics
 from ca_env.terrain import parse_terrain
@@ -48,7 +49,7 @@ class RunConfig:
     sense_timeout: float = 30.0  # how long a sense flood collects reports
     lock_timeout: float = 40.0  # wait for one grant / a helper before giving the turn up
     lease: float = 120.0  # a grant not released by then expires
-    watch_timeout: float = 80.0  # wait for a lagging neighbour before suspecting it
+    watch_timeout: float = 150.0  # wait for a lagging neighbour; `strikes` misses: suspect it
     suspect_time: float = 400.0  # how long a suspected module is left out
     strikes: int = 3  # lock time-outs on one module before it is suspected
     backoff_mean: float = 6.0  # mean extra sleep after an aborted turn
@@ -56,6 +57,7 @@ class RunConfig:
     crash: int = 0  # modules that crash (stop answering) ...
     crash_round: int = 10  # ... once this many rounds are done
     max_time_factor: float = 40.0  # give up (a deadlock) after rounds * sleep_mean * this
+    meta: bool = False  # each lattice cell is a 2x2 meta-module (ca_env.runtime.meta)
     log: bool = False  # keep (round, step, module, rule) for each fired rule (sequential only)
     extra: dict = field(default_factory=dict)
 
@@ -67,6 +69,7 @@ class Runtime:
         self.cfg = cfg
         self.rules = rules if rules is not None else load_rules(cfg.rules)
         self.compiled = compile_rules(self.rules)
+        self.tested = [sorted(o for o in r.cells if o != (0, 0)) for r in self.rules.rules]
         parts = [int(v) for v in cfg.shape.lower().split("x")]
         if len(parts) == 3 and parts[2] != 1:
             raise ValueError("the message runtime is 2D: give the shape as WxH")
@@ -75,10 +78,12 @@ class Runtime:
         self.physics = Physics.block(self.terrain, self.width, self.height, self.rules.initial_state)
         # the window a module senses, locks and synchronizes: the rule window plus one cell
         self.window = (max(1, self.rules.radius_x) + 1, max(1, self.rules.radius_y) + 1)
-        self.loop = EventLoop(cfg.seed, cfg.delay_mean, cfg.loss)
+        self.loop = EventLoop(cfg.seed, cfg.delay_mean, cfg.loss, HOPS_PER_CELL_HOP if cfg.meta else 1)
         self.modules = [
-            Module(self, i, p, s) for i, (p, s) in enumerate(zip(self.physics.pos, self.physics.state, strict=True))
+            Module(self, i, p, s)
+            for i, (p, s) in enumerate(zip(self.physics.pos, self.physics.state, strict=True))
         ]
+        self.meta = MetaCells(self.modules) if cfg.meta else None
         self.n = len(self.modules)
         self.live = list(range(self.n))
         self.stats = dict.fromkeys(STAT_KEYS, 0)
@@ -114,11 +119,12 @@ class Runtime:
 
     def next_wake(self, module: Module, backoff: bool = False) -> None:
         loop = self.loop
-        if self._rng is not None:
+        if self._rng is not None:  # sequential: an aborted turn ends as a no-op (no retry loop)
             if backoff:
-                loop.call_later(1.0, module.wake)
-            else:
-                self._wake_next_in_order()
+                self.turns += 1
+                if self.turns % len(self.live) == 0:
+                    self._end_of_round()
+            self._wake_next_in_order()
             return
         delay = loop.rng.expovariate(1.0 / self.cfg.sleep_mean)
         if backoff:
@@ -206,6 +212,9 @@ class Runtime:
             "lost_messages": loop.lost,
             "lock_waits_per_move": self.stats["lock_waits"] / moves,
             "crashed": len(self.crashed),
+            "meta": cfg.meta,
+            "physical_modules": self.n * (MODULES_PER_CELL if cfg.meta else 1),
+            "module_sub_moves": self.meta.sub_moves() if self.meta else self.fired,
             "loss": cfg.loss,
             **self.stats,
         }

@@ -1,0 +1,69 @@
+"""What ``ca-env simulate --runtime messages`` runs (ca_env/cli.py only dispatches here)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ca_env.runtime.runner import RunConfig, run_messages
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The RunConfig of the ``simulate`` flags (the runtime's own flags have defaults)."""
+    if args.scheduler not in ("round-robin", "async"):
+        raise ValueError("--runtime messages runs asynchronously; --scheduler sync is not supported")
+    return RunConfig(
+        rules=args.rules,
+        shape=args.shape,
+        terrain=args.terrain,
+        rounds=args.rounds,
+        seed=args.seed,
+        sync=not getattr(args, "no_sync", False),
+        loss=getattr(args, "loss", 0.0),
+        crash=getattr(args, "crash", 0),
+        meta=getattr(args, "meta", False),
+    )
+
+
+def simulate_messages(args: argparse.Namespace) -> int:
+    """Run one simulation on the message runtime and print it (one JSON object with --json)."""
+    cfg = config_from_args(args)
+    if getattr(args, "backend", "asyncio") == "ray":
+        from ca_env.runtime.ray_backend import run_on_ray
+
+        out = run_on_ray([cfg])[0]
+    else:
+        out = run_messages(cfg)
+    out["backend"] = getattr(args, "backend", "asyncio")
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(
+            f"{out['rules']} on {out['shape']} (messages runtime, seed {out['seed']}): "
+            f"{out['rounds']} rounds, velocity {out['velocity']:.4f}, {out['moves']} moves, "
+            f"{out['splits']} splits, {out['messages_per_move']:.0f} messages/move, "
+            f"{out['lock_waits_per_move']:.2f} lock waits/move"
+        )
+    return 0
+
+
+def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags of the message runtime, added to ``ca-env simulate``."""
+    p.add_argument(
+        "--runtime",
+        default="core",
+        choices=["core", "messages"],
+        help="core: the batched kernels; messages: modules as actors that only talk to neighbours",
+    )
+    p.add_argument(
+        "--backend",
+        default="asyncio",
+        choices=["asyncio", "ray"],
+        help="messages runtime: the in-process virtual-time loop, or Ray workers",
+    )
+    p.add_argument("--no-sync", action="store_true", help="messages runtime: turn the local synchronizer off")
+    p.add_argument(
+        "--loss", type=float, default=0.0, help="messages runtime: probability a hop loses a message"
+    )
+    p.add_argument("--crash", type=int, default=0, help="messages runtime: modules that crash at round 10")
+    p.add_argument("--meta", action="store_true", help="messages runtime: each cell is a 2x2 meta-module")

@@ -1,0 +1,27 @@
+"""Runs of the message runtime on Ray, across processes or machines (``--backend ray``).
+
+Each run is one Ray actor that owns its event loop, so a seed gives the same result as
+in-process. The modules of one run are not separate Ray actors: a Ray call costs about a
+millisecond, and a 10x5 run exchanges about a million messages.
+"""
+
+from __future__ import annotations
+
+from ca_env.runtime.runner import RunConfig, run_messages
+
+
+def run_on_ray(configs: list[RunConfig], num_cpus: int | None = None) -> list[dict]:
+    """Run each config on a Ray worker; results in the order given."""
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
+
+    @ray.remote
+    class RunActor:
+        def run(self, cfg: RunConfig) -> dict:
+            return run_messages(cfg)
+
+    actors = [RunActor.remote() for _ in range(min(len(configs), num_cpus or 2))]
+    futures = [actors[i % len(actors)].run.remote(cfg) for i, cfg in enumerate(configs)]
+    return ray.get(futures)
