@@ -56,7 +56,7 @@ class RunConfig:
     loss: float = 0.0  # probability that one hop loses a message
     crash: int = 0  # modules that crash (stop answering) ...
     crash_round: int = 10  # ... once this many rounds are done
-    max_time_factor: float = 40.0  # give up (a deadlock) after rounds * sleep_mean * this
+    max_time_factor: float = 10.0  # give up (a deadlock) after rounds * (sleep + 2 sense) * this
     meta: bool = False  # each lattice cell is a 2x2 meta-module (ca_env.runtime.meta)
     log: bool = False  # keep (round, step, module, rule) for each fired rule (sequential only)
     extra: dict = field(default_factory=dict)
@@ -169,7 +169,7 @@ class Runtime:
             for m in self.modules:
                 self.loop.call_later(self.loop.rng.expovariate(1.0 / cfg.sleep_mean), m.wake)
         target = cfg.rounds
-        max_time = cfg.rounds * cfg.sleep_mean * cfg.max_time_factor
+        max_time = cfg.rounds * (cfg.sleep_mean + 2 * cfg.sense_timeout) * cfg.max_time_factor
         if self._rng is not None:  # one module at a time: no deadlock to guard against
             max_time = float("inf")
         self.loop.run_until(lambda: self.rounds_done >= target, max_time)

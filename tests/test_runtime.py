@@ -1,0 +1,103 @@
+"""The message runtime: physics agrees with the core, sequential runs agree move by move with
+the core's round-robin, asynchronous runs keep the robot whole, every message type is used."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ca_env.cli import main
+from ca_env.core import kernels as K
+from ca_env.core.simulator import Simulator
+from ca_env.runtime import protocol as P
+from ca_env.runtime.physics import Physics
+from ca_env.runtime.runner import RunConfig, Runtime, run_messages
+from ca_env.terrain import parse_terrain
+
+
+def test_physics_legal_moves_agree_with_the_core_on_every_3x3() -> None:
+    """All 3^8 neighbourhoods of empty / obstacle / module round a module: same legal moves."""
+    terrain = parse_terrain("flat")
+    offsets = [(dx, dy) for dy in (1, 0, -1) for dx in (-1, 0, 1) if (dx, dy) != (0, 0)]
+    cells = np.zeros((1, 1, 7, 7), dtype=np.uint8)
+    for combo in itertools.product((0, 1, 2), repeat=8):
+        cells[:] = 0
+        positions = [(3, 10)]
+        obstacles = set()
+        for (dx, dy), c in zip(offsets, combo, strict=True):
+            cells[0, 0, 3 + dy, 3 + dx] = c  # the core grid is indexed [b, z, y, x]
+            if c == 2:
+                positions.append((3 + dx, 10 + dy))
+            elif c == 1:
+                obstacles.add((3 + dx, 10 + dy))
+        cells[0, 0, 3, 3] = 2
+        phys = Physics(terrain, positions, [0] * len(positions))
+        phys._solid = {(x, y): (x, y) in obstacles for x in range(2, 5) for y in range(9, 12)}  # test seam
+        mask = K.legal_mask(cells, 0, 0, 3, 3)
+        for d in range(1, 9):
+            assert phys.legal(0, d) == bool(mask >> d & 1), (combo, d)
+
+
+@pytest.mark.parametrize("rules", ["five", "eight", "twentytwo"])
+def test_sequential_runtime_agrees_with_core_move_by_move(rules: str) -> None:
+    """One module active at a time, in the core's round-robin order: the same moves."""
+    rounds = 15
+    sim = Simulator(rules, shape="5x3", seed=3, log_capacity=10000)
+    sim.run(rounds)
+    rt = Runtime(RunConfig(rules=rules, shape="5x3", rounds=rounds, seed=3, schedule="sequential", log=True))
+    out = rt.run()
+    core_log = [tuple(int(v) for v in row) for row in sim.logged_moves(0)]
+    assert rt.log == core_log
+    assert [tuple(p) for p in sim.world.pos[0][:, :2].tolist()] == rt.physics.pos
+    assert out["splits"] == 0 and out["aborted_turns"] == 0
+
+
+@settings(max_examples=4, deadline=None)
+@given(seed=st.integers(0, 10_000), delay=st.floats(0.2, 3.0), sleep=st.floats(0.5, 20.0))
+def test_async_runs_never_split_and_conserve_modules(seed: int, delay: float, sleep: float) -> None:
+    cfg = RunConfig(rules="five", shape="4x3", rounds=8, seed=seed, delay_mean=delay, sleep_mean=sleep)
+    cfg.sense_timeout = 30.0 * delay
+    rt = Runtime(cfg)
+    out = rt.run()
+    assert out["splits"] == 0
+    assert out["rejected_moves"] == 0
+    assert len(set(rt.physics.pos)) == 12
+    assert out["completed"]
+
+
+def test_same_seed_same_result() -> None:
+    a = run_messages(RunConfig(shape="4x3", rounds=10, seed=5))
+    b = run_messages(RunConfig(shape="4x3", rounds=10, seed=5))
+    assert a == b
+
+
+def test_every_protocol_message_type_is_exercised() -> None:
+    seen: set[str] = set()
+    for cfg in (
+        RunConfig(rules="five", shape="4x3", rounds=12, seed=1, meta=True),
+        RunConfig(rules="twentytwo", shape="4x3", rounds=12, seed=1),
+    ):
+        seen |= set(run_messages(cfg)["messages_by_type"])
+    assert seen == set(P.NAMES)
+
+
+def test_faults_crash_and_loss_neither_split_nor_hang() -> None:
+    crash = run_messages(RunConfig(shape="5x3", rounds=15, seed=2, crash=1, crash_round=3))
+    assert crash["crashed"] == 1 and crash["completed"]
+    lossy = run_messages(RunConfig(shape="5x3", rounds=15, seed=2, loss=0.02))
+    assert lossy["lost_messages"] > 0 and lossy["completed"] and lossy["splits"] == 0
+    assert lossy["lock_timeouts"] + lossy["act_timeouts"] + lossy["watch_timeouts"] > 0
+
+
+def test_cli_messages_runtime_json_keys(capsys) -> None:
+    rc = main(["simulate", "--runtime", "messages", "--shape", "4x3", "--rounds", "5", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("splits", "velocity", "messages_per_move", "lock_waits_per_move"):
+        assert key in out
+    assert out["backend"] == "asyncio"
