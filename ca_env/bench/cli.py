@@ -147,9 +147,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise CliError(str(exc)) from None
         elapsed = time.perf_counter() - start
         where = f"{workers} workers" if args.backend == "process" else f"ray {args.address or 'local'}"
+        shared = f", {counts['by_other']} by a concurrent run" if counts.get("by_other") else ""
         print(
-            f"suite {suite.version}: {counts['evaluated']} cells evaluated, {counts['skipped']} already stored "
-            f"({elapsed:.1f} s, {where}) -> {args.db}",
+            f"suite {suite.version}: {counts['evaluated']} cells evaluated, {counts['skipped']} already stored"
+            f"{shared} ({elapsed:.1f} s, {where}) -> {args.db}",
             file=sys.stderr,
         )
         if counts.get("failed"):

@@ -13,6 +13,8 @@ import json
 import os
 import platform
 import subprocess
+import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -22,13 +24,40 @@ from pathlib import Path
 from typing import Any
 
 from ca_env.bench.protocol import SCHEDULER, evaluate, policy_digest, resolve_policy, uses_fast_path
-from ca_env.bench.store import ResultStore
+from ca_env.bench.store import ResultStore, claim_owner, keep_leases
 from ca_env.bench.suite import Suite
 from ca_env.core.world import parse_shape
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 #: values of ``run_suite(backend=...)`` / ``ca-env bench run --backend``
 BACKENDS = ("process", "ray")
+#: seconds a claim on a cell lasts unless its run renews it (every third of it, while it lives)
+LEASE_S = 60.0
+_PR_SET_PDEATHSIG = 1
+
+
+def _end_with_parent(parent_pid: int) -> None:
+    """Pool-worker initializer: the worker ends when the run that started it dies (even by SIGKILL),
+    instead of finishing its cell for nobody. Linux: the kernel sends SIGKILL on the parent's death
+    (prctl PR_SET_PDEATHSIG); everywhere: a thread polls the parent pid twice a second."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent_pid:  # the parent died before the prctl took effect
+        os._exit(1)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="ca-env-parent-watch", daemon=True).start()
 
 
 @dataclass(frozen=True)
@@ -128,6 +157,8 @@ def run_suite(
     address: str | None = None,
     max_retries: int = 1,
     cell_fn: Callable[[Suite, Cell], dict[str, Any]] = evaluate_cell,
+    lease_s: float = LEASE_S,
+    poll_s: float = 0.5,
 ) -> dict[str, int]:
     """Evaluate the cells not stored yet (or stored for another policy digest) and store them.
 
@@ -135,8 +166,12 @@ def run_suite(
     "ray" (one Ray task per cell, local or on the cluster at ``address``; a cell that fails or
     loses its worker is retried ``max_retries`` times, then recorded in the store's failures).
     ``cell_fn`` evaluates one cell (tests substitute one that crashes).
-    Returns counts: ``planned``, ``skipped`` (already stored), ``evaluated`` (rows written) and,
-    for the Ray backend, ``failed`` (cells recorded as failed).
+    Concurrent runs on one database share the cells: each claims a cell in the store before it
+    starts it (``lease_s``, renewed while it runs) and waits (polling every ``poll_s``) for the
+    cells another live run holds, taking them over should that run die.
+    Returns counts: ``planned``, ``skipped`` (already stored), ``evaluated`` (rows written),
+    ``by_other`` (only when nonzero: cells a concurrent run stored meanwhile) and, for the Ray
+    backend, ``failed`` (cells recorded as failed).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -149,11 +184,36 @@ def run_suite(
     todo = [c for c in cells if rerun or stored.get((c.policy, c.task, c.seed)) != digests[c.policy]]
     common = {"git_commit": git_commit(), "hardware": hardware()}
 
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc=f"bench {suite.version}", unit="cell", dynamic_ncols=True)
+    # Cells are claimed in the store before they start, so a concurrent run on the same file takes
+    # the others; cells another live run holds are waited for, and taken over if it dies.
+    owner = claim_owner()
+    done_since = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds") if rerun else None
+    ordered = sorted(todo, key=lambda c: -_cost(suite, c, compiled[c.policy]))
+    remaining = {(c.policy, c.task, c.seed): c for c in ordered}
+    tally = {"evaluated": 0, "failed": 0, "by_other": 0}
+
+    def take(limit: int) -> list[Cell]:
+        claimed, done = store.claim(
+            suite.version, list(remaining), digests, owner, lease_s, limit, done_since
+        )
+        for key in done:
+            del remaining[key]
+            tally["by_other"] += 1
+            if bar is not None:
+                bar.update()
+        return [remaining.pop(key) for key in claimed]
+
     def finish(row: dict[str, Any]) -> None:
         row.update(common)
         row["policy_digest"] = digests[row["policy"]]
         row["date"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         store.write(row)
+        tally["evaluated"] += 1
         if on_row is not None:
             on_row(row)
 
@@ -173,41 +233,58 @@ def run_suite(
                 **common,
             }
         )
+        tally["failed"] += 1
 
-    bar = None
-    if progress and todo:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(todo), desc=f"bench {suite.version}", unit="cell", dynamic_ncols=True)
-    failed = 0
+    stop_leases = keep_leases(store.path, owner, lease_s) if todo else None
     try:
         if backend == "ray":
             from ca_env.bench.ray_backend import run_cells
 
-            ordered = sorted(todo, key=lambda c: -_cost(suite, c, compiled[c.policy]))
-            failed = run_cells(
-                suite,
-                ordered,
-                finish,
-                fail,
-                cell_fn,
-                address=address,
-                max_retries=max_retries,
-                on_done=bar.update if bar is not None else None,
-            )
+            while remaining:
+                batch = take(len(remaining))
+                if not batch:
+                    time.sleep(poll_s)
+                    continue
+                run_cells(
+                    suite,
+                    batch,
+                    finish,
+                    fail,
+                    cell_fn,
+                    address=address,
+                    max_retries=max_retries,
+                    on_done=bar.update if bar is not None else None,
+                )
         elif workers <= 1 or len(todo) <= 1:
-            for cell in todo:
-                finish(cell_fn(suite, cell))
+            while remaining:
+                batch = take(1)
+                if not batch:
+                    time.sleep(poll_s)
+                    continue
+                finish(cell_fn(suite, batch[0]))
                 if bar is not None:
                     bar.update()
         else:
-            ordered = sorted(todo, key=lambda c: -_cost(suite, c, compiled[c.policy]))
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-                pending = {pool.submit(cell_fn, suite, c) for c in ordered}
+            with ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=get_context("spawn"),
+                initializer=_end_with_parent,
+                initargs=(os.getpid(),),
+            ) as pool:
+                pending: dict[Any, Cell] = {}
                 try:
-                    while pending:
-                        done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    while remaining or pending:
+                        # keep each worker busy with one claimed cell, no more: a concurrent run
+                        # claims the rest
+                        if remaining and len(pending) < workers:
+                            for cell in take(workers - len(pending)):
+                                pending[pool.submit(cell_fn, suite, cell)] = cell
+                        if not pending:
+                            time.sleep(poll_s)
+                            continue
+                        done, _ = wait(list(pending), timeout=poll_s, return_when=FIRST_COMPLETED)
                         for fut in done:
+                            del pending[fut]
                             finish(fut.result())
                             if bar is not None:
                                 bar.update()
@@ -216,9 +293,17 @@ def run_suite(
                         fut.cancel()
                     raise
     finally:
+        if stop_leases is not None:
+            stop_leases()
+            try:
+                store.release(owner)  # cells this run claimed but did not finish
+            except Exception:  # noqa: BLE001 - a dead run's claims fall free anyway
+                pass
         if bar is not None:
             bar.close()
-    counts = {"planned": len(cells), "skipped": len(cells) - len(todo), "evaluated": len(todo) - failed}
+    counts = {"planned": len(cells), "skipped": len(cells) - len(todo), "evaluated": tally["evaluated"]}
+    if tally["by_other"]:
+        counts["by_other"] = tally["by_other"]
     if backend == "ray":
-        counts["failed"] = failed
+        counts["failed"] = tally["failed"]
     return counts

@@ -11,13 +11,25 @@ Also within version 1 (added without a bump: older files gain it on their first 
 older code ignores it): ``failures`` as in ``_FAILURES_SCHEMA``, one row per cell that still
 failed after its retries (``--backend ray``), with its error; a later successful row of the cell
 deletes it, and a run plans a failed cell again like any cell without a result.
+Likewise ``claims`` as in ``_CLAIMS_SCHEMA``: the cells a run is evaluating now (owner and lease),
+so that concurrent runs on one file share the cells instead of each evaluating all of them.
+
+Opening checks the file before anything writes to it: tables, columns, declared types, and the
+type of every stored value (a hand-edited row with text in a numeric column is refused, with the
+row named, rather than crashing the report later). A new file is built under a temporary name and
+linked into place, so concurrent first runs never see a half-made database.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import socket
 import sqlite3
-from collections.abc import Iterable
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +90,21 @@ CREATE TABLE IF NOT EXISTS failures (
 );
 """
 
+_CLAIMS_SCHEMA = """
+CREATE TABLE IF NOT EXISTS claims (
+    policy TEXT NOT NULL,
+    suite TEXT NOT NULL,
+    task TEXT NOT NULL,
+    seed INTEGER NOT NULL,
+    owner TEXT NOT NULL,              -- host:pid:token of the run evaluating the cell
+    expires REAL NOT NULL,            -- unix time the lease ends unless the owner renews it
+    PRIMARY KEY (policy, suite, task, seed)
+);
+"""
+
+#: seconds (busy timeout) a connection waits for another process's write lock
+LOCK_TIMEOUT_S = 60.0
+
 #: failure columns in table order
 FAILURE_COLUMNS = (
     "policy",
@@ -130,6 +157,78 @@ class DatabaseError(Exception):
     """The results file cannot be used (corrupt, foreign, other schema version, mixed suites)."""
 
 
+def _expected_tables() -> dict[str, list[tuple[str, str, int]]]:
+    """(name, declared type, not null) of every column of every table, from the schema text."""
+    con = sqlite3.connect(":memory:")
+    try:
+        con.executescript(_SCHEMA + _FAILURES_SCHEMA + _CLAIMS_SCHEMA)
+        return {
+            name: [(c[1], c[2].upper(), c[3]) for c in con.execute(f"PRAGMA table_info({name})")]
+            for (name,) in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+        }
+    finally:
+        con.close()
+
+
+_EXPECTED = _expected_tables()
+#: tables a version-1 file must have; the others are added on the first read-write open
+_REQUIRED_TABLES = ("meta", "results")
+#: the storage classes (``typeof``) a value of each declared type may have
+_STORAGE = {"INTEGER": ("integer",), "REAL": ("real", "integer"), "TEXT": ("text",)}
+
+
+def _check_schema(path: Path, con: sqlite3.Connection) -> None:
+    """Refuse missing tables or columns, changed column types, and values of the wrong type."""
+    tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    for name in _REQUIRED_TABLES:
+        if name not in tables:
+            raise DatabaseError(f"{path}: results database has no table {name!r}; left untouched")
+    for name, expected in _EXPECTED.items():
+        if name not in tables:
+            continue
+        found = {c[1]: (c[2].upper(), c[3]) for c in con.execute(f"PRAGMA table_info({name})")}
+        for column, decl, _notnull in expected:
+            if column not in found:
+                raise DatabaseError(f"{path}: table {name!r} has no column {column!r}; left untouched")
+            if found[column][0] != decl:
+                raise DatabaseError(
+                    f"{path}: column {name}.{column} is declared {found[column][0] or 'untyped'}, "
+                    f"expected {decl}; left untouched"
+                )
+        checks = []
+        for column, decl, notnull in expected:
+            allowed = _STORAGE[decl] + (() if notnull else ("null",))
+            checks.append((column, decl, allowed))
+        where = " OR ".join(
+            f"typeof({c}) NOT IN ({', '.join(repr(a) for a in allowed)})" for c, _, allowed in checks
+        )
+        bad = con.execute(f"SELECT * FROM {name} WHERE {where} LIMIT 1").fetchone()
+        if bad is not None:
+            names = [c[1] for c in con.execute(f"PRAGMA table_info({name})")]
+            values = dict(zip(names, bad, strict=True))
+            for column, decl, allowed in checks:
+                value = values[column]
+                kind = "null" if value is None else type(value).__name__
+                ok = {"int": "integer", "float": "real", "str": "text", "bytes": "blob", "null": "null"}
+                if ok.get(kind, kind) not in allowed:
+                    where_row = ", ".join(
+                        f"{k}={values[k]!r}" for k in ("policy", "task", "seed") if k in values
+                    )
+                    raise DatabaseError(
+                        f"{path}: table {name!r} row ({where_row}) holds {ok.get(kind, kind)} {value!r} in "
+                        f"{decl} column {column!r}; left untouched"
+                    )
+    if "results" in tables:
+        bad = con.execute(
+            "SELECT policy, task, seed, task_kwargs FROM results WHERE NOT json_valid(task_kwargs) LIMIT 1"
+        ).fetchone()
+        if bad is not None:
+            raise DatabaseError(
+                f"{path}: table 'results' row (policy={bad[0]!r}, task={bad[1]!r}, seed={bad[2]!r}) holds "
+                f"task_kwargs that are not JSON ({bad[3]!r}); left untouched"
+            )
+
+
 def _check_existing(path: Path) -> None:
     """Refuse a file that is not our database, without writing to it (read-only open)."""
     with path.open("rb") as fh:
@@ -137,7 +236,7 @@ def _check_existing(path: Path) -> None:
     if not head.startswith(_SQLITE_MAGIC):
         raise DatabaseError(f"{path}: not an SQLite database (corrupt or foreign file); left untouched")
     try:
-        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=LOCK_TIMEOUT_S)
     except sqlite3.Error as exc:
         raise DatabaseError(f"{path}: cannot open ({exc}); left untouched") from None
     try:
@@ -151,16 +250,81 @@ def _check_existing(path: Path) -> None:
             raise DatabaseError(
                 f"{path}: results schema version {version}, this code reads version {SCHEMA_VERSION}; left untouched"
             )
-        row = con.execute("SELECT value FROM meta WHERE key = 'schema'").fetchone()
-        if row is None or row[0] != SCHEMA_NAME:
-            raise DatabaseError(f"{path}: meta table does not name schema {SCHEMA_NAME!r}; left untouched")
         check = con.execute("PRAGMA quick_check").fetchone()[0]
         if check != "ok":
             raise DatabaseError(f"{path}: database is corrupt ({check}); left untouched")
+        has_meta = con.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'"
+        ).fetchone()
+        if has_meta is None:
+            raise DatabaseError(f"{path}: results database has no table 'meta'; left untouched")
+        row = con.execute("SELECT value FROM meta WHERE key = 'schema'").fetchone()
+        if row is None or row[0] != SCHEMA_NAME:
+            raise DatabaseError(f"{path}: meta table does not name schema {SCHEMA_NAME!r}; left untouched")
+        _check_schema(path, con)
+    except sqlite3.OperationalError as exc:
+        if "locked" in str(exc) or "busy" in str(exc):
+            raise DatabaseError(
+                f"{path}: locked by another process for over {LOCK_TIMEOUT_S:.0f} s ({exc}); left untouched"
+            ) from None
+        raise DatabaseError(f"{path}: unreadable results database ({exc}); left untouched") from None
     except sqlite3.DatabaseError as exc:
         raise DatabaseError(f"{path}: corrupt SQLite file ({exc}); left untouched") from None
     finally:
         con.close()
+
+
+def _create(path: Path) -> None:
+    """Make a new, empty database at ``path`` atomically: built under a temporary name in the same
+    folder, then hard-linked into place. A concurrent creator that links first wins; the others
+    find its complete file (never an empty or half-written one) and open that instead."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        con = sqlite3.connect(tmp)
+        try:
+            with con:
+                con.executescript(_SCHEMA + _FAILURES_SCHEMA + _CLAIMS_SCHEMA)
+                con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+                con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                con.executemany(
+                    "INSERT INTO meta (key, value) VALUES (?, ?)",
+                    [("schema", SCHEMA_NAME), ("schema_version", str(SCHEMA_VERSION))],
+                )
+        finally:
+            con.close()
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            pass  # another process created it first: use theirs
+        except OSError:  # a filesystem without hard links: rename, unless someone else was first
+            if not path.exists():
+                os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def claim_owner() -> str:
+    """``host:pid:token``, unique to this run: the owner name of its claims."""
+    return f"{socket.gethostname()}:{os.getpid()}:{os.urandom(4).hex()}"
+
+
+def _owner_alive(owner: str) -> bool:
+    """False when the owner ran on this host and its process is gone (a killed run's claims are
+    free at once); True otherwise (another host's claims end with their lease)."""
+    host, _, rest = owner.partition(":")
+    pid_text = rest.partition(":")[0]
+    if host != socket.gethostname() or not pid_text.isdigit():
+        return True
+    try:
+        os.kill(int(pid_text), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 class ResultStore:
@@ -168,27 +332,18 @@ class ResultStore:
 
     def __init__(self, path: str | Path, readonly: bool = False) -> None:
         self.path = Path(path)
-        if self.path.exists():
-            if self.path.is_dir():
-                raise DatabaseError(f"{self.path}: is a directory, not a results database")
-            _check_existing(self.path)
-            uri = f"{self.path.resolve().as_uri()}?mode={'ro' if readonly else 'rw'}"
-            self.con = sqlite3.connect(uri, uri=True)
-            if not readonly:
-                self.con.executescript(_FAILURES_SCHEMA)  # files written before the table existed
-        elif readonly:
-            raise DatabaseError(f"{self.path}: no results database (run `ca-env bench run` first)")
-        else:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.con = sqlite3.connect(self.path)
-            with self.con:
-                self.con.executescript(_SCHEMA + _FAILURES_SCHEMA)
-                self.con.execute(f"PRAGMA application_id = {APPLICATION_ID}")
-                self.con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-                self.con.executemany(
-                    "INSERT INTO meta (key, value) VALUES (?, ?)",
-                    [("schema", SCHEMA_NAME), ("schema_version", str(SCHEMA_VERSION))],
-                )
+        if not self.path.exists():
+            if readonly:
+                raise DatabaseError(f"{self.path}: no results database (run `ca-env bench run` first)")
+            _create(self.path)
+        if self.path.is_dir():
+            raise DatabaseError(f"{self.path}: is a directory, not a results database")
+        _check_existing(self.path)
+        uri = f"{self.path.resolve().as_uri()}?mode={'ro' if readonly else 'rw'}"
+        self.con = sqlite3.connect(uri, uri=True, timeout=LOCK_TIMEOUT_S)
+        if not readonly:
+            # files written before these tables existed gain them here (after the checks)
+            self.con.executescript(_FAILURES_SCHEMA + _CLAIMS_SCHEMA)
 
     def close(self) -> None:
         self.con.close()
@@ -229,10 +384,11 @@ class ResultStore:
                 f"INSERT OR REPLACE INTO results ({', '.join(COLUMNS)}) VALUES ({', '.join('?' * len(COLUMNS))})",
                 values,
             )
-            self.con.execute(
-                "DELETE FROM failures WHERE policy = ? AND suite = ? AND task = ? AND seed = ?",
-                (row["policy"], row["suite"], row["task"], row["seed"]),
-            )
+            for table in ("failures", "claims"):
+                self.con.execute(
+                    f"DELETE FROM {table} WHERE policy = ? AND suite = ? AND task = ? AND seed = ?",
+                    (row["policy"], row["suite"], row["task"], row["seed"]),
+                )
 
     def write_failure(self, row: dict[str, Any]) -> None:
         """Record (or replace) a cell that failed after its retries, in its own transaction."""
@@ -245,6 +401,82 @@ class ResultStore:
                 f"VALUES ({', '.join('?' * len(FAILURE_COLUMNS))})",
                 [row[c] for c in FAILURE_COLUMNS],
             )
+            self.con.execute(
+                "DELETE FROM claims WHERE policy = ? AND suite = ? AND task = ? AND seed = ?",
+                (row["policy"], row["suite"], row["task"], row["seed"]),
+            )
+
+    def claim(
+        self,
+        suite: str,
+        cells: Iterable[tuple[str, str, int]],
+        digests: dict[str, str],
+        owner: str,
+        lease_s: float,
+        limit: int,
+        done_since: str | None = None,
+    ) -> tuple[list[tuple[str, str, int]], list[tuple[str, str, int]]]:
+        """Claim up to ``limit`` of ``cells`` (policy, task, seed) for ``owner``, in one transaction.
+
+        Returns (claimed, done): ``done`` are the cells that need no evaluation any more, because a
+        row with the policy's current digest is stored (written at or after ``done_since``, an ISO
+        date, when given: a ``--rerun`` replaces only older rows). A cell claimed by another owner
+        whose lease runs and whose process lives is neither: it is left for that owner.
+        """
+        claimed: list[tuple[str, str, int]] = []
+        done: list[tuple[str, str, int]] = []
+        now = time.time()
+        self.con.execute("BEGIN IMMEDIATE")
+        try:
+            for policy, task, seed in cells:
+                key = (policy, suite, task, seed)
+                row = self.con.execute(
+                    "SELECT policy_digest, date FROM results WHERE policy = ? AND suite = ? AND task = ? "
+                    "AND seed = ?",
+                    key,
+                ).fetchone()
+                if (
+                    row is not None
+                    and row[0] == digests[policy]
+                    and (done_since is None or row[1] >= done_since)
+                ):
+                    done.append((policy, task, seed))
+                    continue
+                if len(claimed) >= limit:
+                    continue
+                held = self.con.execute(
+                    "SELECT owner, expires FROM claims WHERE policy = ? AND suite = ? AND task = ? AND seed = ?",
+                    key,
+                ).fetchone()
+                if held is not None and held[0] != owner and held[1] > now and _owner_alive(held[0]):
+                    continue
+                self.con.execute(
+                    "INSERT OR REPLACE INTO claims (policy, suite, task, seed, owner, expires) "
+                    "VALUES (?, ?, ?, ?, ?, ?)",
+                    (*key, owner, now + lease_s),
+                )
+                claimed.append((policy, task, seed))
+            self.con.commit()
+        except BaseException:
+            self.con.rollback()
+            raise
+        return claimed, done
+
+    def renew(self, owner: str, lease_s: float) -> None:
+        """Extend the lease of every cell ``owner`` holds."""
+        with self.con:
+            self.con.execute("UPDATE claims SET expires = ? WHERE owner = ?", (time.time() + lease_s, owner))
+
+    def release(self, owner: str, cell: tuple[str, str, int] | None = None, suite: str | None = None) -> None:
+        """Drop ``owner``'s claims (one cell of ``suite``, or all of them)."""
+        with self.con:
+            if cell is None:
+                self.con.execute("DELETE FROM claims WHERE owner = ?", (owner,))
+            else:
+                self.con.execute(
+                    "DELETE FROM claims WHERE owner = ? AND policy = ? AND suite = ? AND task = ? AND seed = ?",
+                    (owner, cell[0], suite, cell[1], cell[2]),
+                )
 
     def failures(self, suite: str | None = None) -> list[dict[str, Any]]:
         """The failed cells (none for a file older than the table, opened read-only)."""
@@ -281,3 +513,33 @@ class ResultStore:
 
     def suites(self) -> list[str]:
         return [r[0] for r in self.con.execute("SELECT DISTINCT suite FROM results ORDER BY suite")]
+
+
+def keep_leases(path: str | Path, owner: str, lease_s: float) -> Callable[[], None]:
+    """Renew ``owner``'s claims every third of a lease from a thread with its own connection, so a
+    long cell keeps its claim; returns the function that stops it. A run that dies stops renewing
+    and its cells fall free (at once on this host, when the lease ends on another)."""
+    stop = threading.Event()
+
+    def beat() -> None:
+        con = sqlite3.connect(Path(path), timeout=LOCK_TIMEOUT_S, check_same_thread=False)
+        try:
+            while not stop.wait(lease_s / 3):
+                try:
+                    with con:
+                        con.execute(
+                            "UPDATE claims SET expires = ? WHERE owner = ?", (time.time() + lease_s, owner)
+                        )
+                except sqlite3.Error:
+                    pass  # busy for a whole timeout: try again at the next beat
+        finally:
+            con.close()
+
+    thread = threading.Thread(target=beat, name="ca-env-lease", daemon=True)
+    thread.start()
+
+    def halt() -> None:
+        stop.set()
+        thread.join()
+
+    return halt
