@@ -7,8 +7,11 @@
   on the calling thread (the default) and on numba's thread team (``parallel=True``, whose speed
   depends on ``OMP_WAIT_POLICY`` and on what else runs on the cores: run it with and without
   ``OMP_WAIT_POLICY=passive``).
-* ``pettingzoo.sisl.pursuit_v5`` parallel API (8 pursuers; v4 is deprecated in pettingzoo 1.27),
-  uniformly random actions; needs pygame and scipy (``pip install 'pettingzoo[sisl]'``).
+* ``pettingzoo.sisl.pursuit_vN`` parallel API (8 pursuers), the newest version the installed
+  pettingzoo ships (v5 in 1.27, v6 in 1.28, which turned v5 into a stub that raises), picked at
+  run time; uniformly random actions; needs pygame and scipy (``pip install 'pettingzoo[sisl]'``).
+  The JSON keeps the key ``pursuit_v5`` (a figure only when v5 is what ran) and adds ``pursuit``
+  (the yardstick's figure, whichever version) and ``pursuit_version``.
 
 An agent-step is one agent's action executed; every figure is measured in this one process.
 """
@@ -16,9 +19,12 @@ An agent-step is one agent's action executed; every figure is measured in this o
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
+import pkgutil
 import platform
+import re
 import time
 
 import numpy as np
@@ -77,12 +83,28 @@ def bench_vec(seconds: float, worlds: int = 64, parallel: bool = False) -> float
     return n / dt
 
 
-def bench_pursuit(seconds: float) -> float | str:
+def pursuit_version() -> str | None:
+    """The newest ``pursuit_vN`` module the installed pettingzoo ships, e.g. "pursuit_v6"."""
     try:
-        from pettingzoo.sisl import pursuit_v5
+        import pettingzoo.sisl as sisl
+    except ImportError:
+        return None
+    versions = [
+        int(m.group(1))
+        for info in pkgutil.iter_modules(sisl.__path__)
+        if (m := re.fullmatch(r"pursuit_v(\d+)", info.name))
+    ]
+    return f"pursuit_v{max(versions)}" if versions else None
+
+
+def bench_pursuit(seconds: float, version: str | None) -> float | str:
+    if version is None:
+        return "not available in this pettingzoo"
+    try:
+        module = importlib.import_module(f"pettingzoo.sisl.{version}")
+        env = module.parallel_env()
     except ImportError as err:  # pygame / scipy missing
         return f"not installed ({err})"
-    env = pursuit_v5.parallel_env()
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     n_actions = env.action_space(env.possible_agents[0]).n
@@ -105,11 +127,15 @@ def main() -> None:
     args = parser.parse_args()
     import numba
 
-    results = {
+    version = pursuit_version()
+    pursuit = bench_pursuit(args.seconds, version)
+    results: dict[str, float | str | None] = {
         "parallel_env_10x5": bench_parallel(args.seconds),
         "vec_env_64x50": bench_vec(args.seconds),
         "vec_env_64x50_threads": bench_vec(args.seconds, parallel=True),
-        "pursuit_v5": bench_pursuit(args.seconds),
+        "pursuit_v5": pursuit if version == "pursuit_v5" else f"not in this pettingzoo (measured {version})",
+        "pursuit": pursuit,
+        "pursuit_version": version,
     }
     meta = {
         "numba_threads": numba.get_num_threads(),
@@ -121,13 +147,16 @@ def main() -> None:
     if args.json:
         print(json.dumps({"agent_steps_per_s": results, **meta}))
         return
-    for name, value in results.items():
+    figures = {k: v for k, v in results.items() if k not in ("pursuit_v5", "pursuit", "pursuit_version")}
+    figures[version or "pursuit"] = pursuit
+    for name, value in figures.items():
         text = f"{value:>14,.0f}" if isinstance(value, float) else f"  {value}"
         print(f"{name:<22} agent-steps/s {text}")
-    pursuit = results["pursuit_v5"]
-    if isinstance(pursuit, float):
-        print(f"ParallelEnv / pursuit per agent-step: {results['parallel_env_10x5'] / pursuit:.1f}x")
-    print(f"VecEnv target 1,000,000: {'met' if results['vec_env_64x50'] >= 1e6 else 'NOT met'}")
+    parallel = results["parallel_env_10x5"]
+    vec = results["vec_env_64x50"]
+    if isinstance(pursuit, float) and isinstance(parallel, float):
+        print(f"ParallelEnv / {version} per agent-step: {parallel / pursuit:.1f}x")
+    print(f"VecEnv target 1,000,000: {'met' if isinstance(vec, float) and vec >= 1e6 else 'NOT met'}")
     print(
         f"numba threads {meta['numba_threads']} (OMP_WAIT_POLICY {meta['omp_wait_policy']}), "
         f"cpus {meta['cpu_count']}, load average {tuple(round(x, 2) for x in meta['load_average'])}"
