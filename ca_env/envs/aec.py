@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 from pettingzoo import AECEnv
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import NUM_ACTIONS
@@ -108,6 +109,8 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         self._round_illegal = 0
         self._skip_agent_selection = None
         self._begin_round()
+        self._painter.new_episode()
+        self._render_human()
 
     def _begin_round(self) -> None:
         w = self.lattice.world
@@ -178,6 +181,7 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
             self._clear_rewards()
             self.agent_selection = self.possible_agents[int(self._order[self._turn])]
         self._accumulate_rewards()
+        self._render_human()
 
     def _end_round(self) -> None:
         lat, cfg = self.lattice, self.config
@@ -203,3 +207,11 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
             self.truncations[a] = truncated
             self.infos[a] = info
         self._begin_round()
+
+
+def order_enforced_aec(**kwargs: Any) -> OrderEnforcingWrapper:
+    """A :class:`RoundRobinAECEnv` in PettingZoo's order-enforcing wrapper (what ``make_aec`` and
+    ``pettingzoo.make("aec", ...)`` return): using it before ``reset()`` is a clear error
+    ("reset() needs to be called before step") instead of a bare ``KeyError``; attributes such
+    as ``lattice`` reach the env through the wrapper, ``.unwrapped`` is the env itself."""
+    return OrderEnforcingWrapper(RoundRobinAECEnv(**kwargs))

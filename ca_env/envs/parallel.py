@@ -164,6 +164,11 @@ class LatticeAgents:
     def render(self) -> np.ndarray | str | None:
         return self._painter.render(self.lattice, self.render_mode)
 
+    def _render_human(self) -> None:
+        """PettingZoo's convention: ``human`` mode draws on reset and on every step by itself."""
+        if self.render_mode == "human":
+            self.render()
+
     def close(self) -> None:
         self._painter.close()
 
@@ -283,9 +288,11 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
     # ----------------------------------------------------------------- API
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         self.lattice.reset(self._seeds.next(seed))
+        self._painter.new_episode()
         self.agents = self.possible_agents[:]
         self._obs, self._mask, self._legal = self.lattice.observe()
         info = self.lattice.metrics(0)
+        self._render_human()
         return self._observations(), dict.fromkeys(self.agents, info)
 
     def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
@@ -311,6 +318,7 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
         )
         if term or trunc:
             self.agents = []
+        self._render_human()
         return out
 
     def _observations(self) -> dict[str, dict[str, np.ndarray]]:

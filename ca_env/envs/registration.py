@@ -20,7 +20,7 @@ if TYPE_CHECKING:  # the config module imports numpy; `import ca_env` stays ligh
     from ca_env.envs.config import EnvConfig
 
 PARALLEL_ENTRY_POINT = "ca_env.envs.parallel:LatticeParallelEnv"
-AEC_ENTRY_POINT = "ca_env.envs.aec:RoundRobinAECEnv"
+AEC_ENTRY_POINT = "ca_env.envs.aec:order_enforced_aec"
 DEFAULT_MAX_CYCLES = 500
 
 _ID_RE = re.compile(r"^ca_env/[A-Za-z][A-Za-z0-9_]*-v\d+$")
@@ -85,10 +85,12 @@ def make(id: str, **kwargs: Any):
 
 
 def make_aec(id: str, **kwargs: Any):
-    """The exact-semantics AEC view of a registered id (each module observes at its own turn)."""
-    from ca_env.envs.aec import RoundRobinAECEnv
+    """The exact-semantics AEC view of a registered id (each module observes at its own turn), in
+    PettingZoo's order-enforcing wrapper as every PettingZoo AEC env is: use before ``reset()``
+    is a clear error."""
+    from ca_env.envs.aec import order_enforced_aec
 
-    return RoundRobinAECEnv(**_kwargs(id, kwargs))
+    return order_enforced_aec(**_kwargs(id, kwargs))
 
 
 def make_vec(id: str, num_worlds: int = 64, seed: int = 0, **kwargs: Any):

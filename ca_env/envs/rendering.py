@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -12,6 +13,7 @@ import numpy as np
 from ca_env.core.render import frame_ranges, render_ascii, render_rgb, save_gif
 
 RENDER_MODES = ["human", "rgb_array", "ansi"]
+_warned_no_display = False
 
 
 def check_render_mode(render_mode: str | None) -> str | None:
@@ -21,15 +23,43 @@ def check_render_mode(render_mode: str | None) -> str | None:
 
 
 class WorldPainter:
-    """Draws world b of a LatticeBatch in one of the render modes."""
+    """Draws world b of a LatticeBatch in one of the render modes.
+
+    ``rgb_array`` frames keep one size for the whole episode (video recorders reject frames that
+    change size): the canvas is fixed at the first frame after ``new_episode`` from the robot's
+    size and the terrain around it (the robot's window plus its own width and height of room),
+    and each frame shows the part of the world around the robot, following it as it moves.
+    """
 
     def __init__(self, cell_px: int = 8) -> None:
         self.cell_px = cell_px
         self._figure: Any = None
+        self._canvas: tuple[int, int] | None = None  # (columns, rows) of cells
+
+    def new_episode(self) -> None:
+        """Size the canvas afresh at the next frame (called by the envs' ``reset``)."""
+        self._canvas = None
+
+    def window(self, lattice, b: int = 0) -> tuple[tuple[int, int], tuple[int, int]]:
+        """(x_range, y_range) of the next frame: the canvas size, placed around the robot."""
+        w = lattice.world
+        (x0, x1), (y0, y1) = frame_ranges([w.pos[b]], w.terrain)
+        if self._canvas is None:
+            xs, ys = w.pos[b][:, 0], w.pos[b][:, 1]
+            width = int(xs.max() - xs.min()) + 1 if len(xs) else 1
+            height = int(ys.max() - ys.min()) + 1 if len(ys) else 1
+            self._canvas = (x1 - x0 + width, y1 - y0 + height)
+        cols, rows = self._canvas
+        left = (x0 + x1 - cols) // 2  # centred on the robot's window (cropped if it got wider)
+        bottom = y0 if y1 - y0 <= rows else y1 - rows  # floor row shown unless the robot climbed
+        return (left, left + cols), (bottom, bottom + rows)
 
     def frame(self, lattice, b: int = 0) -> np.ndarray:
         w = lattice.world
-        return render_rgb(w.pos[b], w.state[b], w.terrain, cell_px=self.cell_px)
+        x_range, y_range = self.window(lattice, b)
+        return render_rgb(
+            w.pos[b], w.state[b], w.terrain, cell_px=self.cell_px, x_range=x_range, y_range=y_range
+        )
 
     def text(self, lattice, b: int = 0) -> str:
         w = lattice.world
@@ -62,6 +92,15 @@ class WorldPainter:
         except ImportError:
             interactive = False
         if not interactive:
+            global _warned_no_display
+            if not _warned_no_display:
+                _warned_no_display = True
+                warnings.warn(
+                    "ca_env: render_mode='human' has no display here (no DISPLAY, or a non-interactive "
+                    "matplotlib backend): printing text frames to stdout instead",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
             print(self.text(lattice, b), end="\n\n")
             return
         import matplotlib.pyplot as plt
@@ -81,6 +120,7 @@ class WorldPainter:
 
             plt.close(self._figure)
             self._figure = None
+        self._canvas = None
 
 
 def record_gif(
