@@ -10,19 +10,21 @@ whole training config, so :mod:`ca_env.policies.learned` can rebuild the exact o
 
 from __future__ import annotations
 
-import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
+import io
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar, get_type_hints
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
@@ -59,16 +61,16 @@ class TrainConfig:
     """team reward -= split_penalty * (components - 1) after a round"""
     terminate_on_split: bool = True
     """end a world's episode as soon as the robot splits"""
-    shield: str = "local"
+    shield: Literal["local", "none"] = "local"
     """'local': also mask every move that could split the robot as far as its 3x3 window can tell
     (``ca_env.core.local.local_safety_table``), in training and in evaluation; 'none': legal masks only"""
-    turns: str = "all"
+    turns: Literal["all", "spaced", "own"] = "all"
     """'all': every module may move in every round (the env's semantics); 'spaced': in each round
     only the modules whose (x mod 3, y mod 3) is a randomly drawn class may move, so no mover sees
     another's change and each round is one valid sequential schedule (no split from two
     neighbours moving at once, the failure the paper's round-robin semantics never has); 'own': the
     paper's schedule, each module acts on what it sees at its own turn (env schedule='turns')"""
-    reward: str = "team"
+    reward: Literal["team", "local"] = "team"
     """'team': every module gets its world's reward (centroid displacement); 'local': each module
     gets the team reward plus progress_weight * (its own eastward step - the team's mean step),
     minus mover_split_penalty if it tried to move in a round that split the robot"""
@@ -86,8 +88,10 @@ class TrainConfig:
     """Adam step size"""
     n_steps: int = 32
     """rounds per rollout (the batch is n_steps * num_envs agent-steps)"""
-    batch_size: int = 4096
-    """minibatch size in agent-steps"""
+    batch_size: int = 0
+    """minibatch size in agent-steps; 0: an eighth of the rollout (n_steps * slots), which divides it
+    for every robot and num_worlds (SB3 warns on every run when the minibatch does not divide the
+    rollout)"""
     n_epochs: int = 4
     """optimisation epochs per rollout"""
     gamma: float = 0.98
@@ -143,27 +147,44 @@ def field_docs(cls: type) -> dict[str, str]:
 
 
 def parse_config(cls: type[C], argv: list[str] | None = None, description: str | None = None) -> C:
-    """A config dataclass from the command line: one ``--field-name`` flag per field, help from its
-    docstring; booleans get ``--flag/--no-flag``."""
-    docs = field_docs(cls)
-    hints = get_type_hints(cls)
-    parser = argparse.ArgumentParser(
-        description=description or (cls.__doc__ or "").strip(),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    for f in fields(cls):  # type: ignore[arg-type]
-        flag = "--" + f.name.replace("_", "-")
-        kind = hints[f.name]
-        help_text = docs.get(f.name, "")
-        if kind is bool:
-            parser.add_argument(
-                flag, dest=f.name, action=argparse.BooleanOptionalAction, default=f.default, help=help_text
-            )
-        elif kind in (int, float, str):
-            parser.add_argument(flag, dest=f.name, type=kind, default=f.default, help=help_text)
+    """A config dataclass from the command line, through tyro: one ``--field-name`` flag per field,
+    help from its docstring, ``Literal[...]`` choices enforced, booleans ``--flag/--no-flag``.
+    A bad flag or value is one line on stderr (tyro's boxed message, flattened) and exit status 2,
+    not a traceback from deep inside the run."""
+    import tyro
+
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return tyro.cli(cls, args=argv, description=description or (cls.__doc__ or "").strip())
+    except SystemExit as exc:
+        text = captured.getvalue()
+        if exc.code not in (0, None):
+            prog = Path(sys.argv[0]).name or "train"
+            print(f"{prog}: error: {_one_line(text)}", file=sys.stderr)
         else:
-            raise TypeError(f"config field {cls.__name__}.{f.name} has unsupported type {kind!r}")
-    return cls(**vars(parser.parse_args(argv)))  # type: ignore[call-arg]
+            sys.stderr.write(text)
+        raise
+
+
+_BOX = re.compile(r"\x1b\[[0-9;]*m|[\u2500-\u257f]")
+
+
+def _one_line(text: str) -> str:
+    """tyro's error box as one line: title, then the message, without the help pointers."""
+    lines = [line.strip() for line in _BOX.sub(" ", text).splitlines()]
+    kept: list[str] = []
+    for line in lines:
+        if line.startswith(("For full helptext", "Argument helptext")):
+            break
+        if line:
+            kept.append(" ".join(line.split()))
+    if not kept:
+        return text.strip() or "bad command line"
+    title, rest = kept[0], " ".join(kept[1:])
+    if not rest or rest.startswith(title):  # "Unrecognized options: Unrecognized options: ..."
+        return rest or title
+    return f"{title}: {rest}"
 
 
 def run_name(cfg: TrainConfig) -> str:
@@ -242,14 +263,24 @@ def setup(cfg: TrainConfig) -> tuple[str, Path]:
     return str(run_dir), path
 
 
-def ppo_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+def minibatch_size(cfg: TrainConfig, num_envs: int) -> int:
+    """``--batch-size``, or with 0 an eighth of the rollout ``n_steps * num_envs``."""
+    if cfg.batch_size < 0:
+        raise ValueError(f"--batch-size must be >= 0, got {cfg.batch_size}")
+    return cfg.batch_size or max(2, cfg.n_steps * num_envs // 8)
+
+
+def ppo_kwargs(cfg: TrainConfig, num_envs: int | None = None) -> dict[str, Any]:
+    """SB3 PPO / MaskablePPO arguments of a config (``num_envs`` resolves ``--batch-size 0``)."""
     import torch
 
     widths = net_arch(cfg)
+    if cfg.batch_size == 0 and num_envs is None:
+        raise ValueError("ppo_kwargs needs num_envs to size the default minibatch (--batch-size 0)")
     return {
         "learning_rate": cfg.learning_rate,
         "n_steps": cfg.n_steps,
-        "batch_size": cfg.batch_size,
+        "batch_size": minibatch_size(cfg, num_envs or 0),
         "n_epochs": cfg.n_epochs,
         "gamma": cfg.gamma,
         "gae_lambda": cfg.gae_lambda,
@@ -266,6 +297,8 @@ def ppo_kwargs(cfg: TrainConfig) -> dict[str, Any]:
 def build_model(algo_cls, cfg: TrainConfig, env, tb_dir: str | None):
     """A fresh model (its 'stay' logit raised by ``stay_bias``), or the ``--resume`` checkpoint
     attached to ``env``."""
+    # the checkpoint's train_config then records the minibatch size actually used
+    cfg.batch_size = minibatch_size(cfg, env.num_envs)
     if cfg.resume:
         from ca_env.policies.checkpoint import read_checkpoint_config
 
@@ -281,7 +314,7 @@ def build_model(algo_cls, cfg: TrainConfig, env, tb_dir: str | None):
         return algo_cls.load(cfg.resume, env=env, device="cpu", tensorboard_log=tb_dir, **overrides)
     import torch
 
-    model = algo_cls("MlpPolicy", env, tensorboard_log=tb_dir, **ppo_kwargs(cfg))
+    model = algo_cls("MlpPolicy", env, tensorboard_log=tb_dir, **ppo_kwargs(cfg, env.num_envs))
     with torch.no_grad():
         model.policy.action_net.bias[0] += cfg.stay_bias  # action 0 is "stay"
     return model
