@@ -255,3 +255,13 @@ def test_pool_workers_end_with_a_killed_run(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_a_database_that_cannot_be_created_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "afile").write_text("x")
+    db = tmp_path / "afile" / "results.sqlite"  # its folder is a file
+    assert main([*CMDS[0], "--db", str(db), "--out", str(tmp_path / "board")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ca-env: error: ") and "cannot create" in err and len(err.strip().splitlines()) == 1

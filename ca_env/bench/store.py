@@ -335,7 +335,10 @@ class ResultStore:
         if not self.path.exists():
             if readonly:
                 raise DatabaseError(f"{self.path}: no results database (run `ca-env bench run` first)")
-            _create(self.path)
+            try:
+                _create(self.path)
+            except (OSError, sqlite3.Error) as exc:
+                raise DatabaseError(f"{self.path}: cannot create the results database ({exc})") from None
         if self.path.is_dir():
             raise DatabaseError(f"{self.path}: is a directory, not a results database")
         _check_existing(self.path)
