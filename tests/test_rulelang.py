@@ -189,7 +189,48 @@ def test_missing_file_and_not_utf8(tmp_path: Path) -> None:
     binary.write_bytes(b"\xff\xfe\x00rule")
     with pytest.raises(RuleFileError) as info:
         load_rules(binary)
-    assert str(info.value).startswith(f"{binary}:0:0: not UTF-8")
+    # issue 12: the position of the first bad byte, no longer 0:0
+    assert str(info.value).startswith(f"{binary}:1:1: not UTF-8")
+
+
+def test_not_utf8_names_line_and_column_of_the_first_bad_byte(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.rules"
+    path.write_bytes("name: x\n# caf\u00e9 ok\nrule A: \xe9".encode() + b" \xe9t\xe9\n")
+    with pytest.raises(RuleFileError) as info:
+        load_rules(path)
+    assert (info.value.line, info.value.col) == (3, 11)  # columns count characters
+    assert "byte 0xe9" in str(info.value)
+
+
+def _many_rules(n: int, overlap_at: int | None = None) -> str:
+    """n exclusive rules, each a distinct 3x3 pattern of '#', '.' and 'O' around '@' (pairwise
+    disjoint); with ``overlap_at`` the last rule repeats that rule's pattern."""
+    lines = ["name: many", "states: inactive=I active=A", "exclusive: yes", ""]
+    for i in range(n):
+        k = overlap_at if (overlap_at is not None and i == n - 1) else i
+        sym = ["#.O"[(k // 3**d) % 3] for d in range(8)]
+        lines += [
+            f"rule R{i}: set active",
+            f"    {' '.join(sym[0:3])}",
+            f"    {sym[3]} @ {sym[4]}",
+            f"    {' '.join(sym[5:8])}",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def test_exclusivity_check_is_fast_and_reports_the_first_pair(tmp_path: Path) -> None:
+    import time
+
+    from ca_env.rulelang import parse_rules
+
+    text = _many_rules(2000)  # the pairwise scan took 6.2 s on 2,000 rules
+    began = time.perf_counter()
+    assert len(parse_rules(text).rules) == 2000
+    assert time.perf_counter() - began < 3.0
+    with pytest.raises(RuleFileError, match=r"rules R5 \(line 30\) and R300 can match") as info:
+        parse_rules(_many_rules(301, overlap_at=5))
+    assert info.value.line == 4 + 300 * 5 + 1
 
 
 STATEFUL = """\

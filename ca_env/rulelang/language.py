@@ -32,8 +32,9 @@ match one neighbourhood. Every error names the file, line and column.
 
 from __future__ import annotations
 
+import functools
 import importlib.resources
-import itertools
+import operator
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -180,11 +181,36 @@ def load_rules(name_or_path: str | Path | RuleSet) -> RuleSet:
     if not path.is_file():
         known = ", ".join(BUILTIN_RULE_SETS)
         raise RuleFileError(text_name, 0, 0, f"no such rule file (built-in sets: {known})")
+    return parse_rules(_read_text(path, text_name), source=text_name)
+
+
+#: largest rule file read (the shipped ones are a few KiB; a 2,000-rule set is under 1 MiB)
+MAX_RULE_FILE_BYTES = 64 * 1024**2
+
+
+def _read_text(path: Path, source: str) -> str:
+    """The file as UTF-8 text, size-checked before reading; a bad byte is reported at its
+    line:col (the column counts characters, as the parser's do)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        if path.stat().st_size > MAX_RULE_FILE_BYTES:
+            raise RuleFileError(
+                source,
+                0,
+                0,
+                f"too large for a rule file ({path.stat().st_size} bytes, at most {MAX_RULE_FILE_BYTES})",
+            )
+        data = path.read_bytes()
+    except OSError as exc:
+        raise RuleFileError(source, 0, 0, f"cannot read ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8")
     except UnicodeDecodeError as exc:
-        raise RuleFileError(text_name, 0, 0, f"not UTF-8 text ({exc.reason})") from None
-    return parse_rules(text, source=text_name)
+        line_start = data.rfind(b"\n", 0, exc.start) + 1
+        line = data.count(b"\n", 0, exc.start) + 1
+        col = len(data[line_start : exc.start].decode("utf-8")) + 1
+        raise RuleFileError(
+            source, line, col, f"not UTF-8 text (byte 0x{data[exc.start]:02x}: {exc.reason})"
+        ) from None
 
 
 def parse_rules(text: str, source: str = "<string>") -> RuleSet:
@@ -429,9 +455,39 @@ def _check_physics(rule: Rule, source: str) -> None:
 
 
 def _check_exclusive(rules: list[Rule], n_cats: int, source: str) -> None:
-    for first, second in itertools.combinations(rules, 2):
-        offsets = set(first.cells) | set(second.cells)
-        if all(first.allowed(o, n_cats) & second.allowed(o, n_cats) for o in offsets):
+    """No two rules may match one neighbourhood: two rules overlap when, at every cell either
+    tests, their allowed categories intersect. Bit boards keep this near-linear: for each cell and
+    category, the set of rules allowing it is one integer with a bit per rule; the rules that
+    overlap rule i are the AND over i's tested cells of the OR of those sets over i's categories
+    there. The first overlapping pair (i, j), i < j, in file order is reported, as a pairwise
+    scan would."""
+    offsets = sorted({o for rule in rules for o in rule.cells})
+    everyone = (1 << len(rules)) - 1
+    # allows[o][c]: bit j set when rule j allows category c at offset o (untested: all)
+    allows = {o: [0] * n_cats for o in offsets}
+    for j, rule in enumerate(rules):
+        bit = 1 << j
+        for o in offsets:
+            boards = allows[o]
+            for c in rule.allowed(o, n_cats):
+                if 0 <= c < n_cats:
+                    boards[c] |= bit
+    # a rule allowing nothing at some cell never matches, so overlaps nothing there
+    some = {o: functools.reduce(operator.or_, allows[o], 0) for o in offsets}
+    for i, first in enumerate(rules):
+        later = everyone & ~((1 << (i + 1)) - 1)
+        for o in offsets:
+            if not later:
+                break
+            if o in first.cells:
+                boards = allows[o]
+                later &= functools.reduce(
+                    operator.or_, (boards[c] for c in first.cells[o] if 0 <= c < n_cats), 0
+                )
+            else:
+                later &= some[o]
+        if later:
+            second = rules[(later & -later).bit_length() - 1]
             raise RuleFileError(
                 source,
                 second.line,
