@@ -7,19 +7,26 @@ argument) prints one line ``ca-env: error: ...`` and exits with status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
-from collections.abc import Callable, Sequence
-from typing import NoReturn
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from typing import NoReturn, TextIO
 
 EXIT_USAGE = 2
+#: exit status of a run stopped by Ctrl-C (128 + SIGINT), after it printed what it had
+EXIT_INTERRUPTED = 130
+#: ``simulate`` shows a progress bar for runs of at least this many rounds (on a terminal)
+PROGRESS_ROUNDS = 10_000
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
-def _positive(name: str) -> Callable[[str], int]:
+def _positive(name: str, maximum: int | None = None) -> Callable[[str], int]:
     def parse(text: str) -> int:
         try:
             value = int(text)
@@ -27,12 +34,60 @@ def _positive(name: str) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}") from None
         if value < 0:
             raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {value}")
+        if maximum is not None and value > maximum:
+            raise argparse.ArgumentTypeError(f"{name} must be at most {maximum}, got {value}")
         return value
 
     return parse
 
 
+def _byte_count(text: str) -> int:
+    from ca_env.core.limits import parse_bytes
+
+    try:
+        return parse_bytes(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"--max-bytes: {err}") from None
+
+
+def package_version() -> str:
+    """The installed distribution's version (``ca-env --version``)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("ca-env")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown"
+
+
+@contextlib.contextmanager
+def compile_notice(stream: TextIO | None = None, after: float = 1.0) -> Iterator[None]:
+    """Print one line to ``stream`` (stderr) if the block is still running after ``after``
+    seconds: the first run compiles the numba kernels for about 20 s (later runs load them from
+    numba's on-disk cache), and silence that long looks like a hang. Only on a terminal."""
+    stream = sys.stderr if stream is None else stream
+    timer = None
+    if stream.isatty():
+        timer = threading.Timer(
+            after,
+            lambda: print(
+                "ca-env: compiling the simulator kernels (first run only; cached afterwards)...",
+                file=stream,
+                flush=True,
+            ),
+        )
+        timer.daemon = True
+        timer.start()
+    try:
+        yield
+    finally:
+        if timer is not None:
+            timer.cancel()
+
+
 def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
+    from ca_env.core.limits import DEFAULT_MAX_BYTES, MAX_BYTES_ENV
+    from ca_env.core.simulator import MAX_ROUNDS
     from ca_env.core.terrain import terrain_spec_help
 
     p = sub.add_parser(
@@ -44,17 +99,46 @@ def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--shape", default="10x5", help="robot block WxH or WxHxD (layers), e.g. 10x5x5")
     p.add_argument("--terrain", default="flat", help=terrain_spec_help())
     p.add_argument("--scheduler", default="round-robin", choices=["round-robin", "async", "sync"])
-    p.add_argument("--rounds", type=_positive("--rounds"), default=1000)
+    p.add_argument(
+        "--rounds",
+        type=_positive("--rounds", maximum=MAX_ROUNDS),
+        default=1000,
+        help="rounds to run (Ctrl-C stops early and reports the rounds done)",
+    )
     p.add_argument("--seed", type=_positive("--seed"), default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object with the metrics")
     p.add_argument("--gif", metavar="PATH", help="write an animation of the run")
     p.add_argument("--gif-frames", type=_positive("--gif-frames"), default=150, help="most frames in the GIF")
     p.add_argument("--ascii", action="store_true", help="print the final state as text")
+    p.add_argument(
+        "--max-bytes",
+        type=_byte_count,
+        metavar="N",
+        help=f"memory bound for the world, the terrain and the GIF, e.g. 4G (default: "
+        f"${MAX_BYTES_ENV} or {DEFAULT_MAX_BYTES // 1024**3}G)",
+    )
     p.set_defaults(handler=cmd_simulate)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from ca_env.core.render import frame_ranges, render_ascii, render_rgb, save_gif
+    from ca_env.core.limits import MAX_BYTES_ENV
+
+    saved = os.environ.get(MAX_BYTES_ENV)
+    if args.max_bytes is not None:
+        os.environ[MAX_BYTES_ENV] = str(args.max_bytes)
+    try:
+        with compile_notice():
+            return _simulate(args)
+    finally:  # main() may be called again in this process (tests, notebooks)
+        if saved is None:
+            os.environ.pop(MAX_BYTES_ENV, None)
+        else:
+            os.environ[MAX_BYTES_ENV] = saved
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from ca_env.core.limits import check_bytes
+    from ca_env.core.render import frame_ranges, render_rgb, save_gif
     from ca_env.core.simulator import Simulator
     from ca_env.rulelang import load_rules
 
@@ -66,20 +150,62 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     world = sim.world
+    interrupted = False
+    snaps: list[tuple] = []
+    with _progress_bar(args.rounds) as progress:
+        try:
+            if args.gif:
+                every = max(1, -(-args.rounds // max(1, args.gif_frames)))
+                n_snaps = -(-args.rounds // every) + 1
+                check_bytes(n_snaps * world.modules * 25, f"{n_snaps} GIF snapshots")
+                snaps.append((world.pos[0].copy(), world.state[0].copy()))
+                while sim.rounds < args.rounds:
+                    done = sim.rounds
+                    sim.run(min(every, args.rounds - done), lambda n, d=done: progress(d + n))
+                    snaps.append((world.pos[0].copy(), world.state[0].copy()))
+            else:
+                sim.run(args.rounds, progress)
+        except KeyboardInterrupt:
+            interrupted = True
+            if args.gif:
+                snaps.append((world.pos[0].copy(), world.state[0].copy()))
     if args.gif:
-        every = max(1, -(-args.rounds // max(1, args.gif_frames)))
-        snaps = [(world.pos[0].copy(), world.state[0].copy())]
-        done = 0
-        while done < args.rounds:
-            step = min(every, args.rounds - done)
-            sim.run(step)
-            done += step
-            snaps.append((world.pos[0].copy(), world.state[0].copy()))
         xr, yr = frame_ranges([p for p, _ in snaps], world.terrain)
-        frames = [render_rgb(p, s, world.terrain, x_range=xr, y_range=yr) for p, s in snaps]
+        first = render_rgb(*snaps[0], world.terrain, x_range=xr, y_range=yr)
+        check_bytes(
+            2 * len(snaps) * first.nbytes,
+            f"a GIF of {len(snaps)} frames of {first.shape[1]}x{first.shape[0]} px",
+        )
+        frames = [first] + [render_rgb(p, s, world.terrain, x_range=xr, y_range=yr) for p, s in snaps[1:]]
         save_gif(frames, args.gif)
-    else:
-        sim.run(args.rounds)
+    _print_summary(sim, args, interrupted)
+    if interrupted:
+        print(f"ca-env: interrupted after {sim.rounds} of {args.rounds} rounds", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return 0
+
+
+@contextlib.contextmanager
+def _progress_bar(rounds: int) -> Iterator[Callable[[int], None]]:
+    """A callback ``progress(rounds_done)`` drawing a tqdm bar on stderr for long runs on a
+    terminal (tqdm turns itself off elsewhere); a no-op otherwise."""
+    if rounds < PROGRESS_ROUNDS:
+        yield lambda done: None
+        return
+    from tqdm import tqdm
+
+    with tqdm(total=rounds, unit="round", disable=None, delay=1.0, leave=False) as bar:
+
+        def update(done: int) -> None:
+            bar.update(done - bar.n)
+
+        yield update
+
+
+def _print_summary(sim, args: argparse.Namespace, interrupted: bool) -> None:
+    from ca_env.core.render import render_ascii
+
+    world = sim.world
     summary = sim.summary()
     if args.json:
         out = {
@@ -90,19 +216,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             "seed": args.seed,
             **summary.as_dict(),
         }
+        if interrupted:
+            out["interrupted"] = True
         print(json.dumps(out))
     else:
         split = summary.disconnected_round
         dead = summary.deadlock_round
         print(
             f"{sim.rules.name} on {world.shape} over {world.terrain.spec} ({args.scheduler}, seed {args.seed}): "
-            f"{summary.rounds} rounds, velocity {summary.velocity:.4f}, {summary.moves} moves, "
+            f"{summary.rounds} rounds{' (interrupted)' if interrupted else ''}, velocity {summary.velocity:.4f}, {summary.moves} moves, "
             f"{'split at round ' + str(split) if split else 'never split'}, "
             f"{'deadlock at round ' + str(dead) if dead else 'no deadlock'}"
         )
     if args.ascii:
         print(render_ascii(world.pos[0], world.state[0], world.terrain))
-    return 0
 
 
 class _OneLineErrorParser(argparse.ArgumentParser):
@@ -134,6 +261,7 @@ SUBCOMMANDS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _OneLineErrorParser(prog="ca-env", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"ca-env {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     for add in SUBCOMMANDS.values():
         add(sub)
@@ -143,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from ca_env.core.limits import MAX_BYTES_ENV
     from ca_env.core.terrain import TerrainError
     from ca_env.core.world import ShapeError
     from ca_env.rulelang import RuleFileError
@@ -152,6 +281,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (CliError, RuleFileError, TerrainError, ShapeError, ValueError, OSError) as exc:
         print(f"ca-env: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except MemoryError:
+        print(
+            f"ca-env: error: out of memory (lower the input, or the bound {MAX_BYTES_ENV})", file=sys.stderr
+        )
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("ca-env: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

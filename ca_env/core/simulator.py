@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from ca_env.core import kernels as K
+from ca_env.core.limits import check_bytes
 from ca_env.core.rules import HasRuleTables, RuleTables, as_tables
 from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape, WorldBatch
+
+#: most rounds one world may count (its round counter is an int64, and targets add to it)
+MAX_ROUNDS = 2**62
+#: seconds one compiled call may take before control comes back to Python (Ctrl-C, progress)
+CHUNK_SECONDS = 0.2
 
 SCHEDULERS = {
     "round-robin": K.SCHED_ROUND_ROBIN,
@@ -82,6 +90,9 @@ class Simulator:
             radius=(max(2, tables.radius_x), max(2, tables.radius_y)),
             initial_state=tables.initial_state,
         )
+        check_bytes(
+            batch * max(0, log_capacity) * 32, f"a move log of {log_capacity} entries for {batch} world(s)"
+        )
         self.rule_counts = np.zeros((batch, len(tables.rule_names)), dtype=np.int64)
         #: (B, capacity, 4) int64 move log: (round, step in round, module, rule) per fired rule
         self.log = np.zeros((batch, log_capacity, 4), dtype=np.int64)
@@ -90,11 +101,37 @@ class Simulator:
     def rounds(self) -> int:
         return int(self.world.stats[:, K.S_ROUNDS].min())
 
-    def run(self, rounds: int) -> None:
-        """Advance every world by ``rounds`` rounds."""
+    def run(self, rounds: int, progress: Callable[[int], None] | None = None) -> None:
+        """Advance every world by ``rounds`` rounds.
+
+        The compiled kernel runs in chunks of rounds sized to take about :data:`CHUNK_SECONDS`
+        each, so Ctrl-C (``KeyboardInterrupt``, raised between chunks: numba does not see it)
+        stops a long run within a second, with every world in a consistent state at a round
+        boundary (``self.rounds`` says how far it got). ``progress(rounds_done)`` is called
+        after each chunk. Chunking does not change the result: all state lives in the arrays."""
+        rounds = int(rounds)
         if rounds < 0:
             raise ValueError(f"rounds must be >= 0, got {rounds}")
-        target = self.rounds + rounds
+        start = self.rounds
+        if rounds > MAX_ROUNDS - int(self.world.stats[:, K.S_ROUNDS].max()):
+            raise ValueError(
+                f"rounds must be at most {MAX_ROUNDS - start} here (round counters are int64), got {rounds}"
+            )
+        final = start + rounds
+        chunk = 16
+        while self.rounds < final:
+            began = time.perf_counter()
+            self._run_to(min(self.rounds + chunk, final))
+            took = time.perf_counter() - began
+            if took < CHUNK_SECONDS / 2:
+                chunk *= 2
+            elif took > CHUNK_SECONDS * 2 and chunk > 1:
+                chunk //= 2
+            if progress is not None:
+                progress(self.rounds - start)
+
+    def _run_to(self, target: int) -> None:
+        """Run the kernel until every world has ``target`` rounds, growing windows as asked."""
         w, r = self.world, self.tables
         while True:
             K.run_rule_rounds(

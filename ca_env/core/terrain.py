@@ -48,6 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ca_env.core.limits import check_bytes, max_bytes, read_capped
+
 __all__ = ["Terrain", "TerrainError", "parse_terrain", "terrain_spec_help"]
 
 
@@ -280,7 +282,39 @@ def _from_tops(x_min: int, tops: np.ndarray, spec: str, y_min: int = -1) -> Terr
     return Terrain(solid=solid, x_min=x_min, y_min=y_min, spec=spec)
 
 
+def _map_bytes(rows: int, cols: int) -> int:
+    """Peak bytes of building a ``rows x cols`` map: the bool map, its copies (the Terrain's own,
+    the world's uint8 copy, a reversed scan) and the int64 row and column vectors."""
+    return 4 * rows * cols + 32 * cols + 8 * rows
+
+
+def _extent(kind: str, p: dict[str, int]) -> tuple[int, int]:
+    """(rows, columns) of the map :func:`_build` makes for ``kind`` with keys ``p``, from the keys
+    alone, so a spec asking for gigabytes is refused before any array exists."""
+    if kind == "flat":
+        return 1, 1
+    x = p["x"]
+    x_min = min(x, 0) - 1
+    if kind == "step":
+        return p["h"] + 1, x - x_min + 1
+    if kind == "wall":
+        return p["h"] + 1, x + p["w"] + 1 - x_min
+    if kind == "bumps":
+        end = x + (p["n"] - 1) * (p["w"] + p["gap"]) + p["w"]
+        return p["h"] + 1, end + 1 - x_min
+    if kind == "stairs":
+        return p["n"] * p["h"] + 1, x + p["n"] * p["w"] - x_min
+    if kind == "pits":
+        end = x + (p["n"] - 1) * (p["w"] + p["gap"]) + p["w"]
+        return p["d"], end + 1 - x_min
+    if kind == "random":
+        return p["h"] + 1, x + p["length"] + 1 - x_min
+    raise AssertionError(kind)  # pragma: no cover - _KINDS and _extent must agree
+
+
 def _build(kind: str, p: dict[str, int], spec: str) -> Terrain:
+    rows, cols = _extent(kind, p)
+    check_bytes(_map_bytes(rows, cols) + (8 * p["length"] if kind == "random" else 0), f"terrain {spec!r}")
     if kind == "flat":
         return _from_tops(-1, np.zeros(1, np.int64), spec)
     x = p["x"]
@@ -332,8 +366,13 @@ def _load_map(path_str: str, spec: str) -> Terrain:
     if not path_str.strip():
         raise TerrainError(f"terrain spec {spec!r}: map needs a path ('map:PATH')")
     path = Path(path_str).expanduser()
+    cap = max_bytes() // 8  # the text, its lines and the map made of them take several times it
+    what = f"map file {path_str!r}"
     try:
-        text = path.read_text(encoding="utf-8")
+        if path.is_file() and path.stat().st_size > cap:
+            check_bytes(8 * path.stat().st_size, what)
+        with path.open("rb") as stream:  # not only regular files: a pipe or /dev/zero has no size
+            text = read_capped(stream, cap, what).decode("utf-8")
     except FileNotFoundError:
         raise TerrainError(f"map file {path_str!r}: file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -356,6 +395,8 @@ def _load_map(path_str: str, spec: str) -> Terrain:
             if not m:
                 raise TerrainError(f"{where}: bad header {line.strip()!r}, expected 'origin: x=X y=Y'")
             origin = (int(m.group(1)), int(m.group(2)))
+            if max(abs(origin[0]), abs(origin[1])) > _MAX_EXTENT:
+                raise TerrainError(f"{where}: origin {origin} is out of range (|x|, |y| <= {_MAX_EXTENT})")
             origin_seen = True
             continue
         if not line and not rows:
@@ -376,14 +417,15 @@ def _load_map(path_str: str, spec: str) -> Terrain:
     if width == 0:  # pragma: no cover - rows are stripped of blank edges, so some row has text
         raise TerrainError(f"map file {path_str!r}: empty map (no cells)")
     n = len(rows)
+    ox, oy = origin
+    y_min = min(oy, -1)
+    y_hi = max(oy + n, 0)  # exclusive
+    check_bytes(_map_bytes(y_hi - y_min, width) + n * width, f"map file {path_str!r}")
     drawn = np.zeros((n, width), dtype=bool)
     for i, (_, r) in enumerate(rows):
         if r:
             drawn[n - 1 - i, : len(r)] = np.frombuffer(r.encode("ascii"), np.uint8) != ord(".")
 
-    ox, oy = origin
-    y_min = min(oy, -1)
-    y_hi = max(oy + n, 0)  # exclusive
     # Cells outside the drawing follow the default world: solid below y=0, free above.
     ys = np.arange(y_min, y_hi)[:, None]
     solid = np.broadcast_to(ys < 0, (y_hi - y_min, width)).copy()

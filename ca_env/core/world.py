@@ -14,6 +14,7 @@ import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import MAX_STATES, MODULE
+from ca_env.core.limits import check_bytes
 from ca_env.core.rng import seed_states
 from ca_env.core.terrain import Terrain, parse_terrain
 
@@ -112,6 +113,10 @@ class WorldBatch:
         width = _round_up(max(32, shape.width + 2 * margin + 16), 8)
         y0 = terrain.y_min - ry
         height = (max(terrain.y_top, 0) - y0) + shape.height + 2 * margin + 4
+        check_bytes(
+            batch * (shape.depth * height * width + 33 * shape.modules) + terrain.solid.size,
+            f"{batch} world(s) of a {shape} robot on {terrain.spec!r}",
+        )
         world = cls(
             shape=shape,
             terrain=terrain,
@@ -168,6 +173,10 @@ class WorldBatch:
             width *= 2
         if (status == K.STATUS_GROW_Y).any():
             height += max(8, height // 2)
+        check_bytes(
+            self.batch * depth * height * width,
+            f"growing the windows of {self.batch} world(s) to {height}x{width}",
+        )
         self.cells = np.zeros((self.batch, depth, height, width), dtype=np.uint8)
         self.x0 = (self.pos[:, :, 0].min(axis=1) + self.pos[:, :, 0].max(axis=1)) // 2 - width // 2
         self.stats[:, K.S_STATUS] = K.STATUS_OK
