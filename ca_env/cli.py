@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import os
 import sys
@@ -161,7 +162,7 @@ def _simulate(args: argparse.Namespace) -> int:
                 snaps.append((world.pos[0].copy(), world.state[0].copy()))
                 while sim.rounds < args.rounds:
                     done = sim.rounds
-                    sim.run(min(every, args.rounds - done), lambda n, d=done: progress(d + n))
+                    sim.run(min(every, args.rounds - done), functools.partial(_shifted, progress, done))
                     snaps.append((world.pos[0].copy(), world.state[0].copy()))
             else:
                 sim.run(args.rounds, progress)
@@ -171,7 +172,7 @@ def _simulate(args: argparse.Namespace) -> int:
                 snaps.append((world.pos[0].copy(), world.state[0].copy()))
     if args.gif:
         xr, yr = frame_ranges([p for p, _ in snaps], world.terrain)
-        first = render_rgb(*snaps[0], world.terrain, x_range=xr, y_range=yr)
+        first = render_rgb(snaps[0][0], snaps[0][1], world.terrain, x_range=xr, y_range=yr)
         check_bytes(
             2 * len(snaps) * first.nbytes,
             f"a GIF of {len(snaps)} frames of {first.shape[1]}x{first.shape[0]} px",
@@ -183,6 +184,10 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"ca-env: interrupted after {sim.rounds} of {args.rounds} rounds", file=sys.stderr)
         return EXIT_INTERRUPTED
     return 0
+
+
+def _shifted(progress: Callable[[int], None], offset: int, done: int) -> None:
+    progress(offset + done)
 
 
 @contextlib.contextmanager
