@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 import re
-from typing import BinaryIO
+from typing import IO
 
 #: the bound when ``CA_ENV_MAX_BYTES`` is unset: 2 GiB
 DEFAULT_MAX_BYTES = 2 * 1024**3
@@ -68,7 +68,7 @@ def check_bytes(nbytes: int, what: str) -> None:
         )
 
 
-def read_capped(stream: BinaryIO, cap: int, what: str) -> bytes:
+def read_capped(stream: IO[bytes], cap: int, what: str) -> bytes:
     """At most ``cap`` bytes of ``stream``; a longer stream raises :class:`MemoryBoundError`
     after reading ``cap + 1`` bytes (for files whose size cannot be known up front: pipes,
     ``/dev/zero``, zip members whose header lies)."""

@@ -12,6 +12,7 @@ evaluation exactly the inputs it saw in training, and masks illegal moves before
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,66 @@ import numpy as np
 from ca_env.core.geometry import MODULE, NUM_ACTIONS
 from ca_env.core.local import safe_move_masks
 from ca_env.policies.base import Decision, Policy
-from ca_env.policies.checkpoint import ALGORITHMS, CheckpointError, read_checkpoint_config
+from ca_env.policies.checkpoint import (
+    CheckpointError,
+    Sb3Network,
+    read_checkpoint_config,
+    read_sb3_zip,
+)
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """The parts of an SB3 model a policy uses: its torch policy module and spaces."""
+
+    policy: Any  # an SB3 ActorCriticPolicy (torch.nn.Module) with the checkpoint's weights
+    observation_space: Any
+    action_space: Any
+
+
+def _layer_widths(state: dict[str, Any], prefix: str) -> list[int]:
+    """Hidden widths of an SB3 MLP branch from its weights (``prefix.0.weight``, ``.2.``, ...)."""
+    found = {}
+    for key, tensor in state.items():
+        if key.startswith(prefix) and key.endswith(".weight"):
+            index = key[len(prefix) : -len(".weight")]
+            if index.isdigit():
+                found[int(index)] = int(tensor.shape[0])
+    return [found[i] for i in sorted(found)]
+
+
+def build_sb3_policy(net: Sb3Network, where: str) -> LoadedModel:
+    """The SB3 actor-critic module that ``net`` describes, its weights loaded (no unpickling:
+    the class is one of :data:`ca_env.policies.checkpoint.POLICY_CLASSES`, built here)."""
+    import importlib
+
+    import numpy as np
+    import torch
+    from gymnasium import spaces
+
+    klass = getattr(importlib.import_module(net.policy_module), net.policy_class)
+    # the dtype only feeds SB3's preprocessing, which casts a Box observation to float anyway
+    obs_space = spaces.Box(0.0, 1.0, net.obs_shape, dtype=np.float32)
+    act_space: spaces.Discrete = spaces.Discrete(int(net.n_actions))
+    state = net.state_dict
+    arch = {
+        "pi": _layer_widths(state, "mlp_extractor.policy_net."),
+        "vf": _layer_widths(state, "mlp_extractor.value_net."),
+    }
+    try:
+        policy = klass(
+            obs_space,
+            act_space,
+            lambda _progress: 0.0,
+            net_arch=arch,
+            activation_fn=getattr(torch.nn, net.activation),
+        )
+        policy.load_state_dict(state, strict=True)
+    except (RuntimeError, ValueError, TypeError) as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise CheckpointError(f"{where}: weights do not fit a {net.policy_class} ({first[:300]})") from None
+    policy.set_training_mode(False)
+    return LoadedModel(policy, obs_space, act_space)
 
 
 class LearnedPolicy(Policy):
@@ -69,37 +129,29 @@ class LearnedPolicy(Policy):
 
         ``deterministic=None`` takes the checkpoint's ``deterministic`` key (default True), so a
         checkpoint shipped as a sampled controller is evaluated as one by ``make_policy``."""
-        import importlib
-
-        from gymnasium import spaces
+        from ca_env.core.observe import num_channels
 
         path = Path(path)
         meta = read_checkpoint_config(path)
-        module, klass = ALGORITHMS[meta["algo"]]
-        algo = getattr(importlib.import_module(module), klass)
-        try:
-            model = algo.load(path, device="cpu")
-        except Exception as err:  # SB3 raises many kinds on a damaged archive
+        net = read_sb3_zip(path)  # nothing in the zip is unpickled: it may come from anyone
+        radius = int(meta["env_kwargs"]["obs_range"])
+        states = int(meta["env_kwargs"].get("num_states", 1))
+        obs_size = num_channels(states) * (2 * radius + 1) ** 2
+        if net.obs_shape != (obs_size,):
             raise CheckpointError(
-                f"{path}: SB3 could not load it as {klass} ({type(err).__name__}: {err})"
-            ) from None
+                f"{path}: network observes {net.obs_shape}, but obs_range {radius} with {states} "
+                f"state(s) gives ({obs_size},): wrong observation range"
+            )
+        if net.n_actions != NUM_ACTIONS * states:
+            actions = net.n_actions if net.n_actions >= 1 else net.action_space_type
+            raise CheckpointError(
+                f"{path}: network has {actions} actions, expected {NUM_ACTIONS * states} "
+                f"(9 moves x {states} state(s))"
+            )
+        model = build_sb3_policy(net, str(path))
         if deterministic is None:
             deterministic = bool(meta.get("deterministic", True))
-        policy = cls(
-            model, meta, deterministic=deterministic, name=name or path.stem, stay_margin=stay_margin
-        )
-        obs_space, act_space = model.observation_space, model.action_space
-        if not isinstance(obs_space, spaces.Box) or obs_space.shape != (policy.obs_size,):
-            raise CheckpointError(
-                f"{path}: network observes {getattr(obs_space, 'shape', obs_space)}, but obs_range "
-                f"{policy.radius} with {policy.num_states} state(s) gives ({policy.obs_size},): wrong observation range"
-            )
-        if not isinstance(act_space, spaces.Discrete) or int(act_space.n) != policy.num_actions:
-            raise CheckpointError(
-                f"{path}: network has {getattr(act_space, 'n', act_space)} actions, expected "
-                f"{policy.num_actions} (9 moves x {policy.num_states} state(s))"
-            )
-        return policy
+        return cls(model, meta, deterministic=deterministic, name=name or path.stem, stay_margin=stay_margin)
 
     def logits(self, neighbourhoods: np.ndarray) -> np.ndarray:
         """(M, 9S) action logits of the network for (M, k, k) categories, k >= 2r+1 (centre-cropped)."""
