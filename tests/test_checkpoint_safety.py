@@ -194,5 +194,32 @@ def test_unsupported_policy_is_named(tmp_path: Path) -> None:
         make_policy(str(path))
 
 
+# ----------------------------------------------------------------------------- the report stage
+def test_report_reruns_only_policies_whose_files_match_their_rows(tmp_path: Path, monkeypatch) -> None:
+    from ca_env.bench import protocol, report
+
+    kept = tmp_path / "kept.zip"
+    kept.write_bytes(SHIPPED.read_bytes())
+    swapped = tmp_path / "swapped.zip"
+    swapped.write_bytes(SHIPPED.read_bytes())
+    rows = [
+        {"policy": "five", "policy_digest": protocol.policy_digest("five")},
+        {"policy": str(kept), "policy_digest": protocol.policy_digest(str(kept))},
+        {"policy": str(swapped), "policy_digest": protocol.policy_digest(str(swapped))},
+        {"policy": str(tmp_path / "gone.zip"), "policy_digest": "0" * 16},
+        {"policy": "eight", "policy_digest": "not-its-digest"},
+    ]
+    swapped.write_bytes(SHIPPED.read_bytes() + b"changed after the run")
+    assert report.trusted_policies(rows) == {"five", str(kept)}
+    best = {"flat": str(swapped), "bumps": "eight"}
+    monkeypatch.setattr(report, "best_policies", lambda board: best)
+
+    def refuse(spec: str):
+        raise AssertionError(f"loaded untrusted {spec}")
+
+    monkeypatch.setattr(protocol, "resolve_policy", refuse)
+    assert report.write_gifs(None, tmp_path, trusted=report.trusted_policies(rows)) == {}  # type: ignore[arg-type]
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-q"]))

@@ -110,7 +110,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     from ca_env.bench.protocol import available_reference_policies
     from ca_env.bench.ray_backend import RayUnavailableError
-    from ca_env.bench.report import build_board, format_table, write_report
+    from ca_env.bench.report import build_board, format_table, trusted_policies, write_report
     from ca_env.bench.runner import run_suite
     from ca_env.bench.store import DatabaseError
 
@@ -158,11 +158,15 @@ def cmd_run(args: argparse.Namespace) -> int:
                 f"are in the failures table of {args.db}, and the next run tries them again",
                 file=sys.stderr,
             )
-        board = build_board(suite, store.rows(suite.version))
+        store_rows = store.rows(suite.version)
+        board = build_board(suite, store_rows)
     finally:
         store.close()
     if not args.no_report:
-        files = write_report(board, args.out, _command_line(args), gifs=not args.no_gifs)
+        # re-run for GIFs only the policies this command named, or whose files still hash to
+        # their rows' digests (a database from elsewhere names paths of its choosing)
+        trusted = set(policies) | trusted_policies(store_rows)
+        files = write_report(board, args.out, _command_line(args), gifs=not args.no_gifs, trusted=trusted)
         print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
     print(format_table(board))
     return 0
@@ -212,13 +216,18 @@ def _warn_stale(rows: list[dict]) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from ca_env.bench.report import build_board, write_report
+    from ca_env.bench.report import build_board, trusted_policies, write_report
 
     suite = _suite(args.suite)
     with _open(args.db, readonly=True) as store:
-        board = build_board(suite, store.rows(suite.version))
+        rows = store.rows(suite.version)
+        board = build_board(suite, rows)
     files = write_report(
-        board, Path(args.out), f"ca-env bench run --suite {suite.version}", gifs=not args.no_gifs
+        board,
+        Path(args.out),
+        f"ca-env bench run --suite {suite.version}",
+        gifs=not args.no_gifs,
+        trusted=trusted_policies(rows),
     )
     print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
     return 0

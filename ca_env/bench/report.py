@@ -10,6 +10,7 @@ import html
 import json
 import math
 from collections import defaultdict
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -416,8 +417,34 @@ def write_plots(board: Board, out: Path) -> None:
         plt.close(fig)
 
 
-def write_gifs(board: Board, out: Path, frames: int = 30, cell_px: int = 3) -> dict[str, str]:
-    """One small GIF per task of its best policy on the task's first seed; task -> relative path."""
+def trusted_policies(rows: list[dict]) -> set[str]:
+    """The policies of ``rows`` whose file (or built-in rule text) still hashes to the digest
+    stored in every one of their rows: a database names paths, and re-running a path it names is
+    only as safe as the file there, so the report re-runs only what was benchmarked."""
+    from ca_env.bench.protocol import policy_digest
+
+    stored: dict[str, set[str]] = defaultdict(set)
+    for r in rows:
+        stored[r["policy"]].add(r["policy_digest"])
+    trusted = set()
+    for policy, digests in stored.items():
+        path = Path(policy)
+        if not path.is_file() and (path.exists() or "/" in policy or "\\" in policy):
+            continue  # a directory or a missing path: hashing it would mean loading it
+        try:
+            if digests == {policy_digest(policy)}:
+                trusted.add(policy)
+        except (OSError, ValueError):  # gone or unreadable: nothing to re-run
+            pass
+    return trusted
+
+
+def write_gifs(
+    board: Board, out: Path, frames: int = 30, cell_px: int = 3, trusted: Collection[str] | None = None
+) -> dict[str, str]:
+    """One small GIF per task of its best policy on the task's first seed; task -> relative path.
+
+    With ``trusted``, a best policy outside it gets no GIF (it is not loaded at all)."""
     from ca_env.bench.protocol import evaluate, resolve_policy
     from ca_env.core.render import frame_ranges, render_rgb, save_gif
 
@@ -425,6 +452,8 @@ def write_gifs(board: Board, out: Path, frames: int = 30, cell_px: int = 3) -> d
     gif_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, str] = {}
     for name, policy_spec in best_policies(board).items():
+        if trusted is not None and policy_spec not in trusted:
+            continue
         task = board.suite.task(name)
         result = evaluate(
             resolve_policy(policy_spec), task, task.seeds[0], snapshot_every=max(1, task.rounds // frames)
@@ -442,13 +471,19 @@ def write_gifs(board: Board, out: Path, frames: int = 30, cell_px: int = 3) -> d
 
 
 def write_report(
-    board: Board, out: str | Path, command: str, gifs: bool = True, plots: bool = True
+    board: Board,
+    out: str | Path,
+    command: str,
+    gifs: bool = True,
+    plots: bool = True,
+    trusted: Collection[str] | None = None,
 ) -> list[Path]:
-    """Write every leaderboard output under ``out``; returns the files written."""
+    """Write every leaderboard output under ``out``; returns the files written. The GIFs re-run
+    policies: only those in ``trusted`` when given (see :func:`trusted_policies`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
-    gif_paths = write_gifs(board, out) if gifs else {}
+    gif_paths = write_gifs(board, out, trusted=trusted) if gifs else {}
     files += [out / p for p in gif_paths.values()]
     if plots:
         write_plots(board, out)
