@@ -179,7 +179,31 @@ def test_one_ppo_iteration_on_local_ray_then_resume(local_ray, tmp_path: Path) -
     # the stay bias (3.0) makes a fresh policy's entropy well below uniform (ln 9 = 2.2)
     assert report["history"][0]["entropy"] < 1.6
     assert local_ray.is_initialized()  # main() leaves a Ray it did not start running
+    assert_loads_as_the_module_it_saved(checkpoint)
     again = rllib_ppo.main(
         rllib_ppo.Config(**{**small, "resume": str(checkpoint), "save_path": str(tmp_path / "c2")})
     )
     assert again["env_steps"] >= 2 * 128  # the lifetime counters continue from the checkpoint
+
+
+def assert_loads_as_the_module_it_saved(checkpoint: Path) -> None:
+    """The checkpoint is a benchmark policy: its numpy actor gives RLlib's own logits on every
+    3x3 window, and the protocol scores it."""
+    import torch
+    from ray.rllib.core.rl_module.rl_module import RLModule
+
+    from ca_env.bench.protocol import evaluate
+    from ca_env.bench.suite import get_suite
+    from ca_env.core.local import neighbourhood_space
+    from ca_env.core.observe import one_hot
+    from ca_env.policies import make_policy
+
+    policy = make_policy(str(checkpoint))
+    cats = neighbourhood_space()
+    module = RLModule.from_checkpoint(checkpoint / "learner_group" / "learner" / "rl_module" / "shared")
+    obs = one_hot(cats, 1).reshape(len(cats), -1).astype(np.float32)
+    with torch.no_grad():
+        expected = module.forward_inference({"obs": torch.as_tensor(obs)})["action_dist_inputs"].numpy()
+    np.testing.assert_allclose(policy.logits(cats), expected, atol=1e-5)
+    cell = evaluate(policy, get_suite("v0").task("flat-3x2"), seed=0).metrics
+    assert cell.rounds == 1000 and cell.modules == 6

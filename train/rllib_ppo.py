@@ -175,6 +175,7 @@ def save(algo, cfg: Config, path: Path, report: dict[str, Any]) -> Path:
         "env_id": cfg.env_id,
         "env_kwargs": common.env_kwargs(cfg),  # type: ignore[arg-type]
         "rllib_env_config": env_config(cfg),
+        "fcnet_activation": "tanh",  # as algo_config builds the module (read by the policy loader)
         "train_config": dataclasses.asdict(cfg),
         "commit": common.git_commit(),
         "command": " ".join(sys.argv),

@@ -11,7 +11,9 @@ Nothing here unpickles: a checkpoint is untrusted input (SB3's own ``load`` unpi
 ``data`` member, so a crafted zip runs code). :func:`read_sb3_zip` reads the network's layout from
 the readable parts of ``data`` (SB3 stores a text description beside every pickled field) and the
 weights with ``torch.load(..., weights_only=True)``; every member is size-checked before it is
-inflated.
+inflated. An RLlib checkpoint directory (``train/rllib_ppo.py``) keeps its weights as a pickle of
+numpy arrays: :func:`read_rllib_checkpoint` reads it with an unpickler that admits numpy arrays
+and nothing else, so no code in it can run.
 """
 
 from __future__ import annotations
@@ -20,11 +22,14 @@ import ast
 import io
 import json
 import math
+import pickle
 import re
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from ca_env.core.limits import MemoryBoundError, check_bytes, read_capped
 from ca_env.core.local import SHIELDS
@@ -129,25 +134,7 @@ def read_checkpoint_config(path: str | Path) -> dict[str, Any]:
         raise CheckpointError(
             f"{path}: unknown algorithm {meta.get('algo')!r} (one of {', '.join(ALGORITHMS)})"
         )
-    kwargs = meta.get("env_kwargs")
-    if not isinstance(kwargs, dict) or not _is_int(kwargs.get("obs_range")) or kwargs["obs_range"] < 1:
-        raise CheckpointError(f"{path}: {CONFIG_MEMBER} lacks an integer env_kwargs.obs_range >= 1")
-    if kwargs["obs_range"] > 64:
-        raise CheckpointError(
-            f"{path}: env_kwargs.obs_range {kwargs['obs_range']} is out of range (at most 64)"
-        )
-    if not _is_int(kwargs.get("num_states", 1)) or not 1 <= kwargs.get("num_states", 1) <= 64:
-        raise CheckpointError(f"{path}: env_kwargs.num_states must be an integer in 1..64")
-    if not isinstance(meta.get("deterministic", True), bool):
-        raise CheckpointError(
-            f"{path}: deterministic must be true or false, got {meta.get('deterministic')!r}"
-        )
-    margin = meta.get("stay_margin", 0.0)
-    if isinstance(margin, bool) or not isinstance(margin, int | float) or not math.isfinite(margin):
-        raise CheckpointError(f"{path}: stay_margin must be a finite number, got {margin!r}")
-    if not isinstance(meta.get("shield", "none"), str) or meta.get("shield", "none") not in SHIELDS:
-        raise CheckpointError(f"{path}: unknown shield {meta.get('shield')!r} (one of {', '.join(SHIELDS)})")
-    return meta
+    return check_policy_meta(meta, path)
 
 
 def _is_int(value: Any) -> bool:
@@ -294,3 +281,115 @@ def write_checkpoint_meta(path: str | Path, meta: dict[str, Any]) -> Path:
         archive.writestr(CONFIG_MEMBER, text)
     path.with_suffix(".json").write_text(text + "\n", encoding="utf-8")
     return path
+
+
+def check_policy_meta(meta: dict[str, Any], path: Path) -> dict[str, Any]:
+    """The settings every learned policy needs (observation range, states, shield, sampling),
+    checked alike for SB3 zips and RLlib directories."""
+    kwargs = meta.get("env_kwargs")
+    if not isinstance(kwargs, dict) or not _is_int(kwargs.get("obs_range")) or kwargs["obs_range"] < 1:
+        raise CheckpointError(f"{path}: {CONFIG_MEMBER} lacks an integer env_kwargs.obs_range >= 1")
+    if kwargs["obs_range"] > 64:
+        raise CheckpointError(
+            f"{path}: env_kwargs.obs_range {kwargs['obs_range']} is out of range (at most 64)"
+        )
+    if not _is_int(kwargs.get("num_states", 1)) or not 1 <= kwargs.get("num_states", 1) <= 64:
+        raise CheckpointError(f"{path}: env_kwargs.num_states must be an integer in 1..64")
+    if not isinstance(meta.get("deterministic", True), bool):
+        raise CheckpointError(
+            f"{path}: deterministic must be true or false, got {meta.get('deterministic')!r}"
+        )
+    margin = meta.get("stay_margin", 0.0)
+    if isinstance(margin, bool) or not isinstance(margin, int | float) or not math.isfinite(margin):
+        raise CheckpointError(f"{path}: stay_margin must be a finite number, got {margin!r}")
+    if not isinstance(meta.get("shield", "none"), str) or meta.get("shield", "none") not in SHIELDS:
+        raise CheckpointError(f"{path}: unknown shield {meta.get('shield')!r} (one of {', '.join(SHIELDS)})")
+    return meta
+
+
+#: the "algo" key of an RLlib checkpoint's ca_env.json (train/rllib_ppo.py)
+RLLIB_ALGO = "rllib_ppo"
+#: where RLlib (new API stack) keeps the shared module's weights inside a checkpoint directory
+RLLIB_MODULE_STATE = Path("learner_group", "learner", "rl_module", "shared", "module_state.pkl")
+#: the largest weights file read (a module of this project is a few hundred kB)
+MAX_WEIGHTS_BYTES = 256 * 1024**2
+
+
+class _ArraysOnly(pickle.Unpickler):
+    """Unpickles a (nested) dict of numpy arrays and nothing else: any other global, the way a
+    pickle runs code, is refused before it is looked up."""
+
+    ALLOWED = frozenset(
+        {
+            ("collections", "OrderedDict"),
+            ("numpy", "dtype"),
+            ("numpy", "ndarray"),
+            ("numpy._core.numeric", "_frombuffer"),
+            ("numpy.core.numeric", "_frombuffer"),
+            ("numpy._core.multiarray", "_reconstruct"),
+            ("numpy.core.multiarray", "_reconstruct"),
+        }
+    )
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in self.ALLOWED:
+            raise pickle.UnpicklingError(f"refused global {module}.{name} (only numpy arrays may be stored)")
+        return super().find_class(module, name)
+
+
+@dataclass(frozen=True)
+class RLlibNetwork:
+    """An RLlib PPO module's actor, read without running any code from the checkpoint."""
+
+    weights: dict[str, np.ndarray]  # the shared module's state: "encoder.actor_encoder...", "pi..."
+    activation: str  # RLlib's fcnet_activation, e.g. "tanh"
+
+
+def read_rllib_checkpoint(path: str | Path) -> tuple[dict[str, Any], RLlibNetwork]:
+    """The settings and actor weights of a checkpoint directory written by train/rllib_ppo.py."""
+    path = Path(path)
+    if not (path / "rllib_checkpoint.json").is_file():
+        raise CheckpointError(f"{path}: not an RLlib checkpoint directory (no rllib_checkpoint.json in it)")
+    config = path / CONFIG_MEMBER
+    if not config.is_file():
+        raise CheckpointError(
+            f"{path}: no {CONFIG_MEMBER} in the checkpoint directory (train/rllib_ppo.py writes it; "
+            'for another RLlib checkpoint write {"algo": "rllib_ppo", "env_kwargs": {"obs_range": 1}} there)'
+        )
+    if config.stat().st_size > MAX_JSON_BYTES:
+        raise CheckpointError(f"{config}: larger than {MAX_JSON_BYTES} bytes")
+    meta = _read_json(config.read_bytes(), str(config))
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{config} must be a JSON object, got {type(meta).__name__}")
+    if meta.get("algo", RLLIB_ALGO) != RLLIB_ALGO:
+        raise CheckpointError(
+            f"{config}: algo {meta.get('algo')!r} is not an RLlib algorithm ({RLLIB_ALGO!r})"
+        )
+    meta = check_policy_meta({"format": CHECKPOINT_FORMAT, "algo": RLLIB_ALGO, **meta}, config)
+    env = meta.get("rllib_env_config", {})
+    if isinstance(env, dict) and env.get("observation", "flat") not in ("flat", "masked"):
+        raise CheckpointError(f"{config}: unknown observation layout {env.get('observation')!r}")
+    weights_file = path / RLLIB_MODULE_STATE
+    if not weights_file.is_file():
+        raise CheckpointError(f"{path}: no {RLLIB_MODULE_STATE} (the shared module's weights)")
+    if weights_file.stat().st_size > MAX_WEIGHTS_BYTES:
+        raise CheckpointError(f"{weights_file}: larger than {MAX_WEIGHTS_BYTES} bytes")
+    try:
+        with weights_file.open("rb") as fh:
+            state = _ArraysOnly(fh).load()
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as err:
+        raise CheckpointError(f"{weights_file}: not a plain dict of arrays ({err})") from None
+    if not isinstance(state, dict) or not all(
+        isinstance(k, str) and isinstance(v, np.ndarray) for k, v in state.items()
+    ):
+        raise CheckpointError(f"{weights_file}: not a dict of named arrays")
+    activation = str(meta.get("fcnet_activation", "tanh"))
+    if activation not in RLLIB_ACTIVATIONS:
+        raise CheckpointError(
+            f"{config}: unknown fcnet_activation {activation!r} (one of {', '.join(RLLIB_ACTIVATIONS)})"
+        )
+    return meta, RLlibNetwork(dict(state), activation)
+
+
+#: RLlib activation names the numpy forward pass knows
+RLLIB_ACTIVATIONS = ("tanh", "relu", "linear")

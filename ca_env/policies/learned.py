@@ -12,6 +12,7 @@ evaluation exactly the inputs it saw in training, and masks illegal moves before
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,8 +24,10 @@ from ca_env.core.local import safe_move_masks
 from ca_env.policies.base import Decision, Policy
 from ca_env.policies.checkpoint import (
     CheckpointError,
+    RLlibNetwork,
     Sb3Network,
     read_checkpoint_config,
+    read_rllib_checkpoint,
     read_sb3_zip,
 )
 
@@ -36,6 +39,90 @@ class LoadedModel:
     policy: Any  # an SB3 ActorCriticPolicy (torch.nn.Module) with the checkpoint's weights
     observation_space: Any
     action_space: Any
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        """(M, A) float64 action logits for (M, obs_size) float32 observations."""
+        import torch
+
+        with torch.no_grad():
+            dist = self.policy.get_distribution(torch.as_tensor(obs))
+            return dist.distribution.logits.numpy().astype(np.float64)
+
+
+def _relu(x: np.ndarray) -> np.ndarray:
+    return np.maximum(x, 0.0)
+
+
+def _linear(x: np.ndarray) -> np.ndarray:
+    return x
+
+
+_RLLIB_ACTIVATION: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "tanh": np.tanh,
+    "relu": _relu,
+    "linear": _linear,
+}
+
+
+@dataclass(frozen=True)
+class RLlibActor:
+    """An RLlib PPO module's actor as a numpy forward pass: the actor encoder's MLP (activation
+    after every layer), then the policy head's layers (activation between them, none after the
+    last), as RLlib's default PPO catalog builds them. Masking is applied by the policy."""
+
+    encoder: tuple[tuple[np.ndarray, np.ndarray], ...]  # (weight (out, in), bias (out,)) per layer
+    head: tuple[tuple[np.ndarray, np.ndarray], ...]
+    activation: str
+
+    @classmethod
+    def from_network(cls, net: RLlibNetwork, where: str) -> RLlibActor:
+        def layers(prefix: str) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+            idx = sorted(
+                int(k[len(prefix) : -len(".weight")])
+                for k in net.weights
+                if k.startswith(prefix)
+                and k.endswith(".weight")
+                and k[len(prefix) : -len(".weight")].isdigit()
+            )
+            try:
+                out = tuple(
+                    (
+                        net.weights[f"{prefix}{i}.weight"].astype(np.float64),
+                        net.weights[f"{prefix}{i}.bias"].astype(np.float64),
+                    )
+                    for i in idx
+                )
+            except KeyError as err:
+                raise CheckpointError(f"{where}: layer without a bias ({err})") from None
+            for (w, b), (w2, _) in zip(out, out[1:], strict=False):
+                if w.ndim != 2 or b.shape != (w.shape[0],) or w2.shape[1] != w.shape[0]:
+                    raise CheckpointError(f"{where}: the layers of {prefix[:-1]} do not chain")
+            return out
+
+        encoder = layers("encoder.actor_encoder.net.mlp.")
+        head = layers("pi.net.mlp.")
+        if not head:
+            raise CheckpointError(f"{where}: no policy head (pi.net.mlp.*) in the module's weights")
+        return cls(encoder, head, net.activation)
+
+    @property
+    def obs_size(self) -> int:
+        return int((self.encoder or self.head)[0][0].shape[1])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.head[-1][0].shape[0])
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        act = _RLLIB_ACTIVATION[self.activation]
+        h = np.asarray(obs, dtype=np.float64)
+        for w, b in self.encoder:
+            h = act(h @ w.T + b)
+        for k, (w, b) in enumerate(self.head):
+            h = h @ w.T + b
+            if k + 1 < len(self.head):
+                h = act(h)
+        return h
 
 
 def _layer_widths(state: dict[str, Any], prefix: str) -> list[int]:
@@ -153,10 +240,31 @@ class LearnedPolicy(Policy):
             deterministic = bool(meta.get("deterministic", True))
         return cls(model, meta, deterministic=deterministic, name=name or path.stem, stay_margin=stay_margin)
 
+    @classmethod
+    def load_rllib(
+        cls, path: str | Path, deterministic: bool | None = None, name: str | None = None
+    ) -> LearnedPolicy:
+        """An RLlib checkpoint directory written by ``train/rllib_ppo.py`` (no torch, no Ray, no
+        unpickled code: see :func:`ca_env.policies.checkpoint.read_rllib_checkpoint`)."""
+        from ca_env.core.observe import num_channels
+
+        path = Path(path)
+        meta, net = read_rllib_checkpoint(path)
+        actor = RLlibActor.from_network(net, str(path))
+        radius = int(meta["env_kwargs"]["obs_range"])
+        states = int(meta["env_kwargs"].get("num_states", 1))
+        obs_size = num_channels(states) * (2 * radius + 1) ** 2
+        if actor.obs_size != obs_size or actor.n_actions != NUM_ACTIONS * states:
+            raise CheckpointError(
+                f"{path}: the module maps {actor.obs_size} inputs to {actor.n_actions} actions; obs_range "
+                f"{radius} with {states} state(s) needs {obs_size} -> {NUM_ACTIONS * states}"
+            )
+        if deterministic is None:
+            deterministic = bool(meta.get("deterministic", True))
+        return cls(actor, meta, deterministic=deterministic, name=name or path.name)
+
     def logits(self, neighbourhoods: np.ndarray) -> np.ndarray:
         """(M, 9S) action logits of the network for (M, k, k) categories, k >= 2r+1 (centre-cropped)."""
-        import torch
-
         from ca_env.core.observe import one_hot
 
         cats = np.asarray(neighbourhoods)
@@ -165,9 +273,7 @@ class LearnedPolicy(Policy):
             raise ValueError(f"policy {self.name} needs neighbourhoods of range {self.radius}, got {r}")
         cats = cats[:, r - self.radius : r + self.radius + 1, r - self.radius : r + self.radius + 1]
         obs = one_hot(cats, self.num_states).reshape(len(cats), -1).astype(np.float32)
-        with torch.no_grad():
-            dist = self.model.policy.get_distribution(torch.as_tensor(obs))
-            return dist.distribution.logits.numpy().astype(np.float64)
+        return self.model.logits(obs)
 
     def act(self, neighbourhoods: np.ndarray, legal: np.ndarray, rng: np.random.Generator) -> Decision:
         m = len(legal)

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 from ca_env.policies.base import Policy, RandomLegalPolicy, StayPolicy
 from ca_env.policies.rulesets import RulePolicy
 
 
 def make_policy(spec: str) -> Policy:
-    """A policy from a name (``five``, ``eight``, ``twentytwo``, ``stay``, ``random``) or a
-    rule-file path. Learned checkpoints register further loaders in ``POLICY_LOADERS``."""
+    """A policy from a name (``five``, ``eight``, ``twentytwo``, ``stay``, ``random``), a
+    rule-file path, an SB3 checkpoint (``.zip``, see ``POLICY_LOADERS``) or an RLlib checkpoint
+    directory (``train/rllib_ppo.py``)."""
     if spec == "stay":
         return StayPolicy()
     if spec == "random":
@@ -18,6 +20,10 @@ def make_policy(spec: str) -> Policy:
     for suffix, loader in POLICY_LOADERS.items():
         if spec.endswith(suffix):
             return loader(spec)
+    if Path(spec, "rllib_checkpoint.json").is_file():  # an RLlib checkpoint is a directory
+        from ca_env.policies.learned import LearnedPolicy
+
+        return LearnedPolicy.load_rllib(spec)
     return RulePolicy(spec)
 
 
