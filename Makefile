@@ -2,10 +2,10 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-EXTRAS ?= test,plots,rl,ray
+EXTRAS ?= test,plots,rl,ray,docs
 STAMP := $(VENV)/.installed-$(EXTRAS)
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench docs clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -34,5 +34,10 @@ bench: $(STAMP)  ## speed figures of the simulator core
 	OMP_WAIT_POLICY=passive $(BIN)/python benchmarks/bench_core.py
 	OMP_WAIT_POLICY=passive $(BIN)/python benchmarks/bench_env.py
 
+# The documentation site, built from the code (env pages, GIFs, the leaderboard, API pages) into
+# site/ (ignored); --strict turns every warning (a broken link, a missing reference) into a failure.
+docs: $(STAMP)  ## build the documentation site into site/
+	OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/mkdocs build --strict
+
 clean:
-	rm -rf $(VENV) .pytest_cache build *.egg-info
+	rm -rf $(VENV) .pytest_cache build *.egg-info site site-shots
