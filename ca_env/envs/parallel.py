@@ -256,16 +256,16 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
 
     ## Example
 
-    >>> import ca_env
-    >>> env = ca_env.make("ca_env/Locomotion-v0", shape="3x2", max_cycles=5)
-    >>> obs, infos = env.reset(seed=0)
-    >>> env.agents
-    ['module_0', 'module_1', 'module_2', 'module_3', 'module_4', 'module_5']
-    >>> obs["module_0"]["observation"].shape, obs["module_0"]["action_mask"].tolist()
-    ((3, 5, 5), [1, 0, 0, 0, 0, 0, 0, 0, 1])
-    >>> obs, rewards, terminations, truncations, infos = env.step({a: 0 for a in env.agents})
-    >>> rewards["module_0"], infos["module_0"]["round"]
-    (0.0, 1)
+        >>> import ca_env
+        >>> env = ca_env.make("ca_env/Locomotion-v0", shape="3x2", max_cycles=5)
+        >>> obs, infos = env.reset(seed=0)
+        >>> env.agents
+        ['module_0', 'module_1', 'module_2', 'module_3', 'module_4', 'module_5']
+        >>> obs["module_0"]["observation"].shape, obs["module_0"]["action_mask"].tolist()
+        ((3, 5, 5), [1, 0, 0, 0, 0, 0, 0, 0, 1])
+        >>> obs, rewards, terminations, truncations, infos = env.step({a: 0 for a in env.agents})
+        >>> rewards["module_0"], infos["module_0"]["round"]
+        (0.0, 1)
     """
 
     metadata = {
