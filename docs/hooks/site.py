@@ -52,8 +52,11 @@ TUTORIAL_ORDER = {
 #: env name -> (policy filmed on its page, rounds filmed, rounds per frame)
 FILMS = {"Locomotion": ("five", 240, 2), "Obstacles": ("eight", 420, 3), "Layers": ("eight", 240, 2)}
 
-#: (what is wrong, a rule file that has exactly that mistake); the page shows the loader's message
-RULE_ERRORS: list[tuple[str, str]] = [
+#: (what is wrong, a rule file that has exactly that mistake); the page shows the loader's message.
+#: None stands for a file that does not exist, bytes for a file of those bytes.
+RULE_ERRORS: list[tuple[str, str | bytes | None]] = [
+    ("no such file (and not a built-in name)", None),
+    ("a file that is not UTF-8 text", b"name: caf\xe9\n"),
     ("a pattern row before any rule header", "name: x\n    ? @ ?\n"),
     ("a line starting with `rule` that is not `rule NAME: ACTIONS`", "rule R1 move N\n"),
     ("an unknown header key or a stray line", "speed: fast\n"),
@@ -505,18 +508,36 @@ def part_moves(_: str) -> str:
 # ------------------------------------------------------------------------------ rule language
 def part_rule_errors(_: str) -> str:
     """Every loader error, shown as the loader prints it for a file with that mistake."""
-    from ca_env.rulelang import RuleFileError, parse_rules
 
     rows = ["| mistake | the loader says |", "|---|---|"]
     for what, text in RULE_ERRORS:
-        try:
-            parse_rules(text, source="my.rules")
-        except RuleFileError as exc:
-            message = str(exc).replace("|", "\\|")
-        else:
-            raise AssertionError(f"RULE_ERRORS example for {what!r} loads without an error")
+        message = str(_rule_error(what, text)).replace("|", "\\|")
         rows.append(f"| {what} | `{message}` |")
     return "\n".join(rows)
+
+
+def _rule_error(what: str, text: str | bytes | None):
+    """The RuleFileError that loading this example raises (as file ``my.rules``)."""
+    import tempfile
+
+    from ca_env.rulelang import RuleFileError, load_rules, parse_rules
+
+    try:
+        if isinstance(text, str):
+            parse_rules(text, source="my.rules")
+        else:
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / "my.rules"
+                if text is not None:
+                    path.write_bytes(text)
+                try:
+                    load_rules(path)
+                except RuleFileError as exc:
+                    exc.args = tuple(str(a).replace(str(path), "my.rules") for a in exc.args)
+                    raise
+    except RuleFileError as exc:
+        return exc
+    raise AssertionError(f"RULE_ERRORS example for {what!r} loads without an error")
 
 
 def rule_error_sites() -> tuple[set[int], set[int]]:
@@ -524,7 +545,7 @@ def rule_error_sites() -> tuple[set[int], set[int]]:
     import ast
     import traceback
 
-    from ca_env.rulelang import RuleFileError, language, parse_rules
+    from ca_env.rulelang import language
 
     src = Path(language.__file__)
     tree = ast.parse(src.read_text(encoding="utf-8"))
@@ -536,12 +557,10 @@ def rule_error_sites() -> tuple[set[int], set[int]]:
         and getattr(n.exc.func, "id", "") == "RuleFileError"
     }
     hit = set()
-    for _, text in RULE_ERRORS:
-        try:
-            parse_rules(text, source="my.rules")
-        except RuleFileError as exc:
-            frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename) == src]
-            hit.add(frames[-1].lineno)
+    for what, text in RULE_ERRORS:
+        exc = _rule_error(what, text)
+        frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename) == src]
+        hit.add(frames[-1].lineno)
     return sites, hit
 
 
