@@ -143,7 +143,7 @@ def test_every_loader_error_is_on_the_rule_language_page() -> None:
     sites, hit = _hook().rule_error_sites()
     missing = sorted(sites - hit)
     assert not missing, (
-        f"ca_env/rulelang/language.py raises RuleFileError on lines {missing} that no example of "
+        f"ca_env/rulelang raises RuleFileError at {missing}, which no example of "
         "RULE_ERRORS in docs/hooks/site.py reaches: add one, so the rule-language page shows it"
     )
 
@@ -155,7 +155,9 @@ def test_tests_named_by_the_pages_exist() -> None:
     assert len(named) > 10
     for path, name in sorted(named):
         source = (REPO / path).read_text(encoding="utf-8")
-        assert re.search(rf"^def {name}\(", source, re.M), f"{path}::{name} is named in docs/ but does not exist"
+        assert re.search(rf"^def {name}\(", source, re.M), (
+            f"{path}::{name} is named in docs/ but does not exist"
+        )
 
 
 @pytest.mark.tutorial

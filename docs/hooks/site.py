@@ -104,6 +104,14 @@ RULE_ERRORS: list[tuple[str, str | bytes | None]] = [
     ),
     ("a corner turn without a pivot module", "rule R1: move NE\n    ? . .\n    ? @ ?\n    ? ? ?\n"),
     (
+        "patterns that span more than 64 cells together (the window is one 64-bit board)",
+        "rule R1: move E\n"
+        + "    . . . . . . . . .\n" * 4
+        + "    . . . . @ . . . .\n"
+        + "    # # # # # # # # #\n"
+        + "    . . . . . . . . .\n" * 3,
+    ),
+    (
         "two rules of an exclusive set that can match one neighbourhood",
         "exclusive: yes\nrule R1: move E\n    # @ .\n    # # #\nrule R2: move E\n    ? @ .\n    # # #\n",
     ),
@@ -354,7 +362,7 @@ def env_page(spec) -> str:
         "",
         f"![{spec.id}: the {policy} rule set, {rounds} rounds](gifs/{name}.gif)",
         "",
-        f"*The {policy} rule set on this id's robot and terrain, seed 0, {rounds} rounds, a frame every "
+        f"*The `{policy}` rule set on this id's robot and terrain, seed 0, {rounds} rounds, a frame every "
         f"{every} rounds; {how}. Blue: modules, grey: obstacles, dark: the floor.*",
         "",
         "| | |",
@@ -541,26 +549,29 @@ def _rule_error(what: str, text: str | bytes | None):
 
 
 def rule_error_sites() -> tuple[set[int], set[int]]:
-    """(lines of every ``raise RuleFileError`` in the language module, lines the examples hit)."""
+    """(every ``raise RuleFileError`` of the loader and the compiler as (file, line), those the
+    examples reach)."""
     import ast
     import traceback
 
+    from ca_env.rulelang import compile as compiler
     from ca_env.rulelang import language
 
-    src = Path(language.__file__)
-    tree = ast.parse(src.read_text(encoding="utf-8"))
-    sites = {
-        n.lineno
-        for n in ast.walk(tree)
-        if isinstance(n, ast.Raise)
-        and isinstance(n.exc, ast.Call)
-        and getattr(n.exc.func, "id", "") == "RuleFileError"
-    }
+    sources = {Path(m.__file__).name: Path(m.__file__) for m in (language, compiler)}
+    sites = set()
+    for name, src in sources.items():
+        for n in ast.walk(ast.parse(src.read_text(encoding="utf-8"))):
+            if (
+                isinstance(n, ast.Raise)
+                and isinstance(n.exc, ast.Call)
+                and getattr(n.exc.func, "id", "") == "RuleFileError"
+            ):
+                sites.add((name, n.lineno))
     hit = set()
     for what, text in RULE_ERRORS:
         exc = _rule_error(what, text)
-        frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename) == src]
-        hit.add(frames[-1].lineno)
+        frames = [f for f in traceback.extract_tb(exc.__traceback__) if Path(f.filename) in sources.values()]
+        hit.add((Path(frames[-1].filename).name, frames[-1].lineno))
     return sites, hit
 
 
