@@ -37,7 +37,7 @@ bench: $(STAMP)  ## speed figures of the simulator core
 # The documentation site, built from the code (env pages, GIFs, the leaderboard, API pages) into
 # site/ (ignored); --strict turns every warning (a broken link, a missing reference) into a failure.
 docs: $(STAMP)  ## build the documentation site into site/
-	OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/mkdocs build --strict
+	OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 clean:
 	rm -rf $(VENV) .pytest_cache build *.egg-info site site-shots

@@ -85,7 +85,9 @@ def test_generated_parts_come_from_the_code(site: Path) -> None:
     rulelang = (site / "rulelang" / "index.html").read_text(encoding="utf-8")
     assert "my.rules:1:1: no rules in file" in rulelang  # the loader's own message
     verifier = (site / "verifier" / "index.html").read_text(encoding="utf-8")
-    assert "456 states" in verifier and "counterexample to safety" in verifier
+    assert (
+        "456 states" in verifier and "counterexample to safety" in verifier and "safety violated" in verifier
+    )
     board = (REPO / "leaderboard" / "LEADERBOARD.md").read_text(encoding="utf-8")
     first_policy = re.search(r"^\| 1 \| ([^|]+) \|", board, re.M)
     benchmark = (site / "benchmark" / "index.html").read_text(encoding="utf-8")

@@ -648,22 +648,19 @@ def part_docstring(module: str) -> str:
 
 # ----------------------------------------------------------------------------------- verifier
 def part_verify(arg: str) -> str:
-    """A live verification: the result line and, when one exists, the shortest counterexample."""
-    from ca_env.verify import format_trace, verify
+    """``ca-env verify`` run now, and what it prints (the timings are this build machine's)."""
+    import contextlib
+
+    from ca_env.cli import main
 
     rules, shape, scheduler = arg.split(",")
-    r = verify(rules, shape, scheduler=scheduler)
-    out = [
-        "```text",
-        f"$ ca-env verify --rules {rules} --shape {shape} --scheduler {scheduler}",
-        f"{r.states} states, {r.transitions} transitions, complete: {r.complete}",
-        *(f"{k}: {v}" for k, v in r.verdicts.items()),
-        "```",
-    ]
-    for prop, trace in r.traces.items():
-        out += ["", f"The shortest counterexample to {prop}:", "", "```text"]
-        out += [format_trace(trace, r.terrain_obj, idle_lines=False), "```"]
-    return "\n".join(out)
+    argv = ["verify", "--rules", rules, "--shape", shape, "--scheduler", scheduler, "--no-progress"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        status = main(argv)
+    return "\n".join(
+        ["```text", f"$ ca-env {' '.join(argv)}", buf.getvalue().rstrip(), f"$ echo $?\n{status}", "```"]
+    )
 
 
 def part_see_also_model(_: str) -> str:
