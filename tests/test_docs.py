@@ -25,13 +25,17 @@ SHOTS = REPO / "site-shots"
 HOOK = REPO / "docs" / "hooks" / "site.py"
 ENV = {**os.environ, "OMP_WAIT_POLICY": "passive", "NUMBA_NUM_THREADS": "1", "NO_MKDOCS_2_WARNING": "1"}
 
-#: script -> (arguments of its small run, a line its output must contain, needs ray)
+#: script -> (arguments of its small run, a line its output must contain, optional extras it needs)
 TUTORIALS = {
-    "write_a_rule_set": (["--rounds", "60"], "verify 3x2 round-robin: 456 states", False),
-    "maskable_ppo_to_leaderboard": (["--timesteps", "2000"], "leaderboard written to", False),
-    "cleanrl_parallel_env": (["--iterations", "2", "--num-steps", "32"], "iteration 2:", False),
-    "rllib_parallel_env": (["--iterations", "1"], "iteration 1:", True),
-    "evaluate_on_ray": (["--tasks", "flat-3x2"], "'evaluated': 6", True),
+    "write_a_rule_set": (["--rounds", "60"], "verify 3x2 round-robin: 456 states", ()),
+    "maskable_ppo_to_leaderboard": (
+        ["--timesteps", "2000"],
+        "leaderboard written to",
+        ("torch", "sb3_contrib"),
+    ),
+    "cleanrl_parallel_env": (["--iterations", "2", "--num-steps", "32"], "iteration 2:", ("torch",)),
+    "rllib_parallel_env": (["--iterations", "1"], "iteration 1:", ("ray", "torch")),
+    "evaluate_on_ray": (["--tasks", "flat-3x2"], "'evaluated': 6", ("ray",)),
 }
 
 
@@ -165,10 +169,9 @@ def test_tests_named_by_the_pages_exist() -> None:
 @pytest.mark.tutorial
 @pytest.mark.parametrize("script", sorted(TUTORIALS))
 def test_tutorial_runs(script: str, tmp_path: Path) -> None:
-    args, expect, needs_ray = TUTORIALS[script]
-    if needs_ray:
-        pytest.importorskip("ray")
-    pytest.importorskip("torch")
+    args, expect, needs = TUTORIALS[script]
+    for module in needs:  # the ray and rl extras are optional: skip cleanly without them
+        pytest.importorskip(module)
     if "--out" in (REPO / "tutorials" / f"{script}.py").read_text(encoding="utf-8"):
         args = [*args, "--out", str(tmp_path)]
     proc = subprocess.run(

@@ -24,7 +24,6 @@ import inspect
 import io
 import os
 import re
-import sys
 import textwrap
 from pathlib import Path
 
@@ -37,8 +36,6 @@ TUTORIALS = ROOT / "tutorials"
 MARKER = re.compile(r"^<!-- ca_env:(?P<name>\S+) -->$", re.M)
 
 os.environ.setdefault("OMP_WAIT_POLICY", "passive")
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
 
 #: tutorials in teaching order, with their nav titles; a script not listed here comes last
 TUTORIAL_ORDER = {
