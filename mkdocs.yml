@@ -74,3 +74,4 @@ nav:
   - Notes:
       - ARCHITECTURE.md
       - verification.md
+      - runtime.md

@@ -19,12 +19,14 @@ cached under ``build/docs-cache/``, keyed by a hash of the package sources.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import inspect
 import io
 import os
 import re
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 from mkdocs.structure.files import File, Files
@@ -49,10 +51,30 @@ TUTORIAL_ORDER = {
 #: env name -> (policy filmed on its page, rounds filmed, rounds per frame)
 FILMS = {"Locomotion": ("five", 240, 2), "Obstacles": ("eight", 420, 3), "Layers": ("eight", 240, 2)}
 
+
 #: (what is wrong, a rule file that has exactly that mistake); the page shows the loader's message.
 #: None stands for a file that does not exist, bytes for a file of those bytes.
-RULE_ERRORS: list[tuple[str, str | bytes | None]] = [
+def _too_large(path: Path) -> contextlib.AbstractContextManager:
+    """A sparse file one byte over the loader's size limit (nothing is written to disk)."""
+    from ca_env.rulelang.language import MAX_RULE_FILE_BYTES
+
+    with path.open("wb") as fh:
+        fh.truncate(MAX_RULE_FILE_BYTES + 1)
+    return contextlib.nullcontext()
+
+
+def _unreadable(path: Path) -> contextlib.AbstractContextManager:
+    """A file the system refuses to read (simulated: the docs build runs as any user, root too)."""
+    from unittest import mock
+
+    path.write_text("name: x\n", encoding="utf-8")
+    return mock.patch.object(Path, "read_bytes", side_effect=PermissionError(13, "Permission denied"))
+
+
+RULE_ERRORS: list[tuple[str, str | bytes | Callable[[Path], contextlib.AbstractContextManager] | None]] = [
     ("no such file (and not a built-in name)", None),
+    ("a file larger than the loader reads (64 MiB)", _too_large),
+    ("a file that cannot be read", _unreadable),
     ("a file that is not UTF-8 text", b"name: caf\xe9\n"),
     ("a pattern row before any rule header", "name: x\n    ? @ ?\n"),
     ("a line starting with `rule` that is not `rule NAME: ACTIONS`", "rule R1 move N\n"),
@@ -521,7 +543,7 @@ def part_rule_errors(_: str) -> str:
     return "\n".join(rows)
 
 
-def _rule_error(what: str, text: str | bytes | None):
+def _rule_error(what: str, text: str | bytes | Callable[[Path], contextlib.AbstractContextManager] | None):
     """The RuleFileError that loading this example raises (as file ``my.rules``)."""
     import tempfile
 
@@ -533,10 +555,14 @@ def _rule_error(what: str, text: str | bytes | None):
         else:
             with tempfile.TemporaryDirectory() as tmp:
                 path = Path(tmp) / "my.rules"
-                if text is not None:
+                situation: contextlib.AbstractContextManager = contextlib.nullcontext()
+                if isinstance(text, bytes):
                     path.write_bytes(text)
+                elif text is not None:
+                    situation = text(path)
                 try:
-                    load_rules(path)
+                    with situation:
+                        load_rules(path)
                 except RuleFileError as exc:
                     exc.args = tuple(str(a).replace(str(path), "my.rules") for a in exc.args)
                     raise
