@@ -1,19 +1,28 @@
-"""Speed of the simulator core: module-updates per second for the 5-rule set.
+"""Speed of the simulator core: module-updates per second for the 5-rule set, against C.
 
-Prints, in one run, the compiled core at batch 1 and 256 on 10x5 and 40x20 robots, the
-pure-Python reference simulator of the tests on the same robots, and the cost-per-round
-scaling (4x the modules should cost at most 4.5x the time). Timings are wall-clock on
-whatever else the machine is doing: compare figures from one run only.
+Prints, in one run: the compiled core and ``benchmarks/limit.c`` (a plain C loop of the 5-rule
+set under random round-robin, one world, built here with ``cc -O3 -march=native -DSKIP`` when a
+C compiler is found) back to back on the same core, ``--repeat`` times each, with the median
+ratio per shape; the core at batch 256 on one thread and on two (the scaling); the pure-Python
+reference simulator of the tests; and the cost-per-round scaling in modules. Timings are
+wall-clock on whatever else the machine is doing (the load average is printed): compare
+figures from one run only.
 
-    python benchmarks/bench_core.py [--seconds 2] [--threads N]
+    python benchmarks/bench_core.py [--seconds 2] [--repeat 3] [--threads 2] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
+import re
+import shutil
+import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,14 +30,17 @@ os.environ.setdefault("OMP_WAIT_POLICY", "passive")  # before numba starts its O
 
 import numba  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[0] / "tests"))
 
 from ca_env.core.simulator import Simulator  # noqa: E402
-from ca_env.rulelang import load_rules
+from ca_env.rulelang import load_rules  # noqa: E402
+
+SHAPES = ("10x5", "40x20")
 
 
-def time_core(shape: str, batch: int, seconds: float, connectivity: bool = True) -> tuple[float, float]:
-    """(module-updates per second, microseconds per round per world)."""
+def time_core(shape: str, batch: int, seconds: float, connectivity: bool = True) -> tuple[float, float, float]:
+    """(module-updates per second, microseconds per round per world, velocity of world 0)."""
     sim = Simulator(load_rules("five"), shape=shape, batch=batch, seed=0, check_connectivity=connectivity)
     sim.run(3)  # compile and warm up
     n = sim.world.modules
@@ -40,7 +52,33 @@ def time_core(shape: str, batch: int, seconds: float, connectivity: bool = True)
         if elapsed > seconds:
             break
         rounds *= 2
-    return n * batch * rounds / elapsed, elapsed / rounds / batch * 1e6
+    return n * batch * rounds / elapsed, elapsed / rounds / batch * 1e6, sim.summary(0).velocity
+
+
+def build_c_loop(workdir: Path) -> Path | None:
+    """Compile limit.c with the skip test; None when no C compiler is on PATH."""
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if cc is None:
+        return None
+    exe = workdir / "limit"
+    subprocess.run([cc, "-O3", "-march=native", "-DSKIP", str(HERE / "limit.c"), "-o", str(exe)], check=True)
+    return exe
+
+
+def time_c(exe: Path, shape: str, seconds: float) -> tuple[float, float]:
+    """(module-updates per second, velocity) of the C loop, run for about ``seconds``."""
+    w, h = (int(v) for v in shape.split("x"))
+    rounds = 64
+    while True:
+        start = time.perf_counter()
+        out = subprocess.run([str(exe), str(w), str(h), str(rounds)], capture_output=True, text=True, check=True)
+        if time.perf_counter() - start > seconds:
+            break
+        rounds *= 2
+    m = re.search(r"([\d.]+)M module-updates/s, velocity ([-\d.]+)", out.stdout)
+    if m is None:
+        raise RuntimeError(f"unexpected output of the C loop: {out.stdout!r}")
+    return float(m[1]) * 1e6, float(m[2])
 
 
 def time_reference(shape: str, seconds: float) -> float:
@@ -55,39 +93,117 @@ def time_reference(shape: str, seconds: float) -> float:
     return ref.n * rounds / (time.perf_counter() - start)
 
 
+def _pin_one_core() -> set[int] | None:
+    """Pin this process (and the C loop it starts) to one core; return the old affinity."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    old = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(old)})
+    return old
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="minimum timed seconds per figure")
-    parser.add_argument("--threads", type=int, default=None, help="numba threads (default: all cores)")
+    parser.add_argument("--repeat", type=int, default=3, help="C/core pairs per shape (medians are reported)")
+    parser.add_argument("--threads", type=int, default=2, help="numba threads for the scaling figure")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--quick", action="store_true", help="skip the reference and the module scaling")
     args = parser.parse_args()
-    if args.threads:
-        numba.set_num_threads(args.threads)
-    print(
-        f"# ca_env core benchmark: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"numba {numba.__version__}, {numba.get_num_threads()} threads"
+    out: dict = {
+        "machine": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "numba": numba.__version__,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "load_average_start": os.getloadavg(),
+    }
+    say = (lambda *a, **k: None) if args.json else print
+    say(
+        f"# ca_env core benchmark: {out['machine']}, {out['cpu_count']} cores, numba {out['numba']}, "
+        f"load average {tuple(round(x, 2) for x in out['load_average_start'])}"
     )
-    print(f"{'simulator':<22}{'robot':>8}{'batch':>7}{'Mupdates/s':>12}{'us/round/world':>16}")
-    figures = {}
-    for shape in ("10x5", "40x20"):
-        for batch in (1, 256):
-            rate, per_round = time_core(shape, batch, args.seconds)
-            figures[shape, batch] = per_round
-            print(f"{'compiled core':<22}{shape:>8}{batch:>7}{rate / 1e6:>12.1f}{per_round:>16.2f}")
-        rate = time_reference(shape, args.seconds)
-        print(f"{'reference (Python)':<22}{shape:>8}{1:>7}{rate / 1e6:>12.3f}{'':>16}")
-    rate, _ = time_core("10x5", 256, args.seconds, connectivity=False)
-    print(f"{'core, no conn. check':<22}{'10x5':>8}{256:>7}{rate / 1e6:>12.1f}")
-    print("\n# cost per round vs modules (batch 1, connectivity checked every round)")
-    base = None
-    for shape in ("10x5", "20x10", "40x20", "80x40"):
-        _, per_round = time_core(shape, 1, args.seconds / 2)
-        w, h = (int(v) for v in shape.split("x"))
-        n = w * h
-        base = base or (n, per_round)
-        print(
-            f"{shape:>8} {n:>6} modules {per_round:>10.2f} us/round  "
-            f"x{per_round / base[1]:.2f} time for x{n / base[0]:.0f} modules"
+    with tempfile.TemporaryDirectory() as tmp:
+        exe = build_c_loop(Path(tmp))
+        out["c_compiler"] = exe is not None
+        # 1. one thread, one core: the core against the C loop, pairs back to back
+        numba.set_num_threads(1)
+        old_affinity = _pin_one_core()
+        say("\n# one thread, pinned to one core: 5-rule set, batch 1, connectivity checked every round")
+        say(f"{'robot':>7}{'run':>5}{'C Mupd/s':>11}{'core Mupd/s':>13}{'ratio':>7}{'C vel':>8}{'core vel':>9}")
+        out["vs_c"] = {}
+        for shape in SHAPES:
+            rows = []
+            for rep in range(args.repeat):
+                c_rate, c_vel = time_c(exe, shape, args.seconds) if exe else (float("nan"), float("nan"))
+                core_rate, _, core_vel = time_core(shape, 1, args.seconds)
+                rows.append((c_rate, core_rate))
+                say(
+                    f"{shape:>7}{rep + 1:>5}{c_rate / 1e6:>11.1f}{core_rate / 1e6:>13.1f}"
+                    f"{core_rate / c_rate:>7.2f}{c_vel:>8.4f}{core_vel:>9.4f}"
+                )
+            ratios = [core / c for c, core in rows]
+            entry = {
+                "c_mupdates": [c / 1e6 for c, _ in rows],
+                "core_mupdates": [core / 1e6 for _, core in rows],
+                "ratio_median": statistics.median(ratios),
+            }
+            out["vs_c"][shape] = entry
+            say(f"{shape:>7} median ratio core / C: {entry['ratio_median']:.2f}")
+        nc_rate, _, _ = time_core("40x20", 1, args.seconds, connectivity=False)
+        out["core_no_connectivity_40x20_mupdates"] = nc_rate / 1e6
+        say(f"{'40x20':>7} core without the connectivity check: {nc_rate / 1e6:.1f}M")
+        if old_affinity is not None:
+            os.sched_setaffinity(0, old_affinity)
+    # 2. threads: batch 256, one thread then several, back to back
+    say(f"\n# batch 256: one thread against {args.threads} (all cores unpinned)")
+    say(f"{'robot':>7}{'run':>5}{'1 thread':>10}{f'{args.threads} threads':>12}{'speed-up':>10}")
+    out["threads"] = {}
+    for shape in SHAPES:
+        rows = []
+        for rep in range(args.repeat):
+            numba.set_num_threads(1)
+            one, _, _ = time_core(shape, 256, args.seconds)
+            numba.set_num_threads(args.threads)
+            many, _, _ = time_core(shape, 256, args.seconds)
+            rows.append((one, many))
+            say(f"{shape:>7}{rep + 1:>5}{one / 1e6:>10.1f}{many / 1e6:>12.1f}{many / one:>10.2f}")
+        entry = {
+            "one_thread_mupdates": [a / 1e6 for a, _ in rows],
+            "threads_mupdates": [b / 1e6 for _, b in rows],
+            "speedup_median": statistics.median(b / a for a, b in rows),
+        }
+        c_med = statistics.median(out["vs_c"][shape]["c_mupdates"]) * 1e6
+        entry["per_core_vs_c_median"] = statistics.median(b / args.threads / c_med for _, b in rows)
+        out["threads"][shape] = entry
+        say(
+            f"{shape:>7} median speed-up {entry['speedup_median']:.2f}, per core against C "
+            f"{entry['per_core_vs_c_median']:.2f}"
         )
+    numba.set_num_threads(1)
+    if not args.quick:
+        say("\n# pure-Python reference simulator (tests/reference_sim.py), batch 1")
+        out["reference_mupdates"] = {}
+        for shape in SHAPES:
+            rate = time_reference(shape, args.seconds)
+            out["reference_mupdates"][shape] = rate / 1e6
+            say(f"{shape:>7}{rate / 1e6:>10.3f}M")
+        say("\n# cost per round vs modules (batch 1, one thread, connectivity checked every round)")
+        base = None
+        out["per_round_us"] = {}
+        for shape in ("10x5", "20x10", "40x20", "80x40"):
+            _, per_round, _ = time_core(shape, 1, args.seconds / 2)
+            w, h = (int(v) for v in shape.split("x"))
+            n = w * h
+            base = base or (n, per_round)
+            out["per_round_us"][shape] = per_round
+            say(
+                f"{shape:>8} {n:>6} modules {per_round:>10.2f} us/round  "
+                f"x{per_round / base[1]:.2f} time for x{n / base[0]:.0f} modules"
+            )
+    out["load_average_end"] = os.getloadavg()
+    say(f"\nload average at the end {tuple(round(x, 2) for x in out['load_average_end'])} (shared machine: noisy)")
+    if args.json:
+        print(json.dumps(out))
 
 
 if __name__ == "__main__":

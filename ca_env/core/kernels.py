@@ -129,6 +129,43 @@ def match_rule(cells, b, z, gx, gy, forbid, rx, ry):
     return -1
 
 
+@nb.njit(cache=True, inline="always")
+def match_plan(cells, b, z, gx, gy, offsets, kill, all_rules):
+    """:func:`match_rule` by a :class:`~ca_env.core.rules.MatchPlan`: same answer, cell by cell.
+
+    Each cell read drops the rules its category rules out; the first cells are those every
+    rule needs free, so a boxed-in module (most of a robot) costs a few reads, not the window.
+    """
+    alive = all_rules
+    zero = np.uint64(0)
+    for j in range(offsets.shape[0]):
+        alive &= ~kill[j, cells[b, z, gy + offsets[j, 1], gx + offsets[j, 0]] & 7]
+        if alive == zero:
+            return -1
+    return _lowest_bit(alive)
+
+
+@nb.njit(inline="always")
+def _lowest_bit(mask):
+    r = 0
+    while (mask >> np.uint64(r)) & np.uint64(1) == np.uint64(0):
+        r += 1
+    return r
+
+
+@nb.njit(inline="always")
+def _match_flat(flat, base, deltas, kill, all_rules):
+    """:func:`match_plan` on the flattened cells: ``base`` the module's flat index, ``deltas``
+    the plan's offsets as flat steps (one add and one load a cell: the hot loop)."""
+    alive = all_rules
+    zero = np.uint64(0)
+    for j in range(deltas.shape[0]):
+        alive &= ~kill[j, flat[base + deltas[j]] & 7]
+        if alive == zero:
+            return -1
+    return _lowest_bit(alive)
+
+
 _ALL27 = (1 << 27) - 1
 _NOT_COL0 = _ALL27 ^ 0x1249249
 _NOT_COL2 = _ALL27 ^ 0x4924924
@@ -444,14 +481,29 @@ def run_rule_rounds(
     tmap,
     tx0,
     ty0,
+    offsets,
+    kill,
+    all_rules,
+    use_plan,
 ):
-    """Run every world until ``stats[b, S_ROUNDS] == target_rounds`` or its window must grow."""
+    """Run every world until ``stats[b, S_ROUNDS] == target_rounds`` or its window must grow.
+
+    ``offsets``, ``kill``, ``all_rules`` are the rule set's :class:`~ca_env.core.rules.MatchPlan`
+    (turns under round-robin and async match by it when ``use_plan``); ``forbid`` serves the rest.
+    """
     n_worlds = pos.shape[0]
     n = pos.shape[1]
     moves_only = True
     for k in range(moves.shape[0]):
         if moves[k] == 0:
             moves_only = False
+    depth = cells.shape[1]
+    height = cells.shape[2]
+    width = cells.shape[3]
+    flat = cells.reshape(-1)  # a view: the plan path reads cells by flat index
+    deltas = np.empty(offsets.shape[0], dtype=np.int64)
+    for j in range(offsets.shape[0]):
+        deltas[j] = offsets[j, 1] * width + offsets[j, 0]
     for b in nb.prange(n_worlds):
         if stats[b, S_STATUS] != STATUS_OK:
             continue
@@ -474,15 +526,27 @@ def run_rule_rounds(
                 else:
                     for step in range(n):
                         order[step] = rng_bounded(s, n)
-                for step in range(n):
-                    i = order[step]
-                    k = _fire(
-                        cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry,
-                        rule_counts, moves_only,
-                    )  # fmt: skip
-                    if k >= 0:
-                        matched += 1
-                        _log(log, stats, b, rnd, step, i, k)
+                if use_plan:
+                    x0b = x0[b]
+                    for step in range(n):
+                        i = order[step]
+                        base = ((b * depth + pos[b, i, 2]) * height + pos[b, i, 1] - y0) * width + pos[b, i, 0] - x0b
+                        k = _match_flat(flat, base, deltas, kill, all_rules)
+                        if k >= 0:
+                            apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k])
+                            rule_counts[b, k] += 1
+                            matched += 1
+                            _log(log, stats, b, rnd, step, i, k)
+                else:
+                    for step in range(n):
+                        i = order[step]
+                        k = _fire(
+                            cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry,
+                            rule_counts, moves_only,
+                        )  # fmt: skip
+                        if k >= 0:
+                            matched += 1
+                            _log(log, stats, b, rnd, step, i, k)
                 # under round-robin every module was tried on the current state; async may
                 # have missed the modules that could still act
                 deadlocked = matched == 0 and (

@@ -93,10 +93,30 @@ def rng_bounded(s, n):
 
 @nb.njit(cache=True)
 def rng_permute(s, order):
-    """Fisher-Yates shuffle of ``order`` (already filled) in place; same draws as PyRng."""
+    """Fisher-Yates shuffle of ``order`` (already filled) in place; same draws as PyRng.
+
+    :func:`rng_next` written out on locals: the state stays in registers for the whole
+    shuffle instead of going through memory at every draw (the shuffle is a large part of a
+    round of a mostly idle robot)."""
     n = order.shape[0]
+    s0 = s[0]
+    s1 = s[1]
+    s2 = s[2]
+    s3 = s[3]
     for i in range(n - 1, 0, -1):
-        j = rng_bounded(s, i + 1)
+        result = _rotl(s1 * np.uint64(5), 7) * np.uint64(9)
+        t = s1 << np.uint64(17)
+        s2 ^= s0
+        s3 ^= s1
+        s1 ^= s2
+        s0 ^= s3
+        s2 ^= t
+        s3 = _rotl(s3, 45)
+        j = np.int64(((result >> np.uint64(32)) * np.uint64(i + 1)) >> np.uint64(32))
         tmp = order[i]
         order[i] = order[j]
         order[j] = tmp
+    s[0] = s0
+    s[1] = s1
+    s[2] = s2
+    s[3] = s3

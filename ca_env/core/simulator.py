@@ -96,6 +96,7 @@ class Simulator:
             raise ValueError(f"rounds must be >= 0, got {rounds}")
         target = self.rounds + rounds
         w, r = self.world, self.tables
+        plan = r.plan
         while True:
             K.run_rule_rounds(
                 w.cells,
@@ -118,6 +119,10 @@ class Simulator:
                 w.tmap,
                 w.terrain.x_min,
                 w.terrain.y_min,
+                plan.offsets,
+                plan.kill,
+                np.uint64(plan.all_rules),
+                plan.usable,
             )
             if not w.handle_growth():
                 break
