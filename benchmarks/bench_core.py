@@ -39,7 +39,9 @@ from ca_env.rulelang import load_rules  # noqa: E402
 SHAPES = ("10x5", "40x20")
 
 
-def time_core(shape: str, batch: int, seconds: float, connectivity: bool = True) -> tuple[float, float, float]:
+def time_core(
+    shape: str, batch: int, seconds: float, connectivity: bool = True
+) -> tuple[float, float, float]:
     """(module-updates per second, microseconds per round per world, velocity of world 0)."""
     sim = Simulator(load_rules("five"), shape=shape, batch=batch, seed=0, check_connectivity=connectivity)
     sim.run(3)  # compile and warm up
@@ -71,7 +73,9 @@ def time_c(exe: Path, shape: str, seconds: float) -> tuple[float, float]:
     rounds = 64
     while True:
         start = time.perf_counter()
-        out = subprocess.run([str(exe), str(w), str(h), str(rounds)], capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [str(exe), str(w), str(h), str(rounds)], capture_output=True, text=True, check=True
+        )
         if time.perf_counter() - start > seconds:
             break
         rounds *= 2
@@ -129,7 +133,9 @@ def main() -> None:
         numba.set_num_threads(1)
         old_affinity = _pin_one_core()
         say("\n# one thread, pinned to one core: 5-rule set, batch 1, connectivity checked every round")
-        say(f"{'robot':>7}{'run':>5}{'C Mupd/s':>11}{'core Mupd/s':>13}{'ratio':>7}{'C vel':>8}{'core vel':>9}")
+        say(
+            f"{'robot':>7}{'run':>5}{'C Mupd/s':>11}{'core Mupd/s':>13}{'ratio':>7}{'C vel':>8}{'core vel':>9}"
+        )
         out["vs_c"] = {}
         for shape in SHAPES:
             rows = []
@@ -201,7 +207,9 @@ def main() -> None:
                 f"x{per_round / base[1]:.2f} time for x{n / base[0]:.0f} modules"
             )
     out["load_average_end"] = os.getloadavg()
-    say(f"\nload average at the end {tuple(round(x, 2) for x in out['load_average_end'])} (shared machine: noisy)")
+    say(
+        f"\nload average at the end {tuple(round(x, 2) for x in out['load_average_end'])} (shared machine: noisy)"
+    )
     if args.json:
         print(json.dumps(out))
 

@@ -530,7 +530,11 @@ def run_rule_rounds(
                     x0b = x0[b]
                     for step in range(n):
                         i = order[step]
-                        base = ((b * depth + pos[b, i, 2]) * height + pos[b, i, 1] - y0) * width + pos[b, i, 0] - x0b
+                        base = (
+                            ((b * depth + pos[b, i, 2]) * height + pos[b, i, 1] - y0) * width
+                            + pos[b, i, 0]
+                            - x0b
+                        )
                         k = _match_flat(flat, base, deltas, kill, all_rules)
                         if k >= 0:
                             apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k])
