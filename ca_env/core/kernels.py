@@ -508,6 +508,8 @@ def run_rule_rounds(
         if stats[b, S_STATUS] != STATUS_OK:
             continue
         order = np.empty(n, dtype=np.int64)
+        where = np.empty(n, dtype=np.int64)  # plan path: flat index of each module's cell
+        where_x0 = x0[b] - 1  # the window column ``where`` was computed for (none yet)
         wpos = np.empty((1, n, 3), dtype=np.int64)
         stack = np.empty(n, dtype=np.int64)
         actions = np.zeros(n, dtype=np.int64)
@@ -527,17 +529,19 @@ def run_rule_rounds(
                     for step in range(n):
                         order[step] = rng_bounded(s, n)
                 if use_plan:
-                    x0b = x0[b]
+                    if where_x0 != x0[b]:  # first round of the call, or the window moved
+                        where_x0 = x0[b]
+                        for i in range(n):
+                            where[i] = ((b * depth + pos[b, i, 2]) * height + pos[b, i, 1] - y0) * width + (
+                                pos[b, i, 0] - where_x0
+                            )
                     for step in range(n):
                         i = order[step]
-                        base = (
-                            ((b * depth + pos[b, i, 2]) * height + pos[b, i, 1] - y0) * width
-                            + pos[b, i, 0]
-                            - x0b
-                        )
-                        k = _match_flat(flat, base, deltas, kill, all_rules)
+                        k = _match_flat(flat, where[i], deltas, kill, all_rules)
                         if k >= 0:
-                            apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k])
+                            d = moves[k]
+                            apply_move(cells, pos, state, stats, x0, y0, b, i, d, set_states[k])
+                            where[i] += _DIRS[d, 1] * width + _DIRS[d, 0]
                             rule_counts[b, k] += 1
                             matched += 1
                             _log(log, stats, b, rnd, step, i, k)
