@@ -77,6 +77,44 @@ def bench_vec(seconds: float, worlds: int = 64, parallel: bool = False) -> float
     return n / dt
 
 
+def bench_maskable_path(seconds: float, worlds: int = 64) -> float:
+    """The env side of MaskablePPO's rollout collection, call for call: sb3-contrib's
+    ``get_action_masks(env)`` (``np.stack(env.env_method("action_masks"))``), then
+    ``env.step(actions)`` (random legal actions stand in for the network)."""
+    from sb3_contrib.common.maskable.utils import get_action_masks
+
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="10x5", num_worlds=worlds, seed=0, max_cycles=500)
+    venv.reset()
+    rng = np.random.default_rng(0)
+
+    def step() -> int:
+        venv.step(_masked_random(get_action_masks(venv), rng))
+        return venv.num_envs
+
+    n, dt = _timed(step, seconds)
+    return n / dt
+
+
+def bench_maskable_collect(seconds: float, worlds: int = 64) -> float:
+    """Whole ``MaskablePPO.collect_rollouts`` (network forward, buffer, SB3's per-slot info loop
+    included) on one thread: what training actually gets, for scale."""
+    import torch
+    from sb3_contrib import MaskablePPO
+
+    torch.set_num_threads(1)
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="10x5", num_worlds=worlds, seed=0, max_cycles=500)
+    model = MaskablePPO("MlpPolicy", venv, n_steps=16, batch_size=256, device="cpu", seed=0)
+    _, callback = model._setup_learn(10**9, callback=None)
+    callback.on_training_start(locals(), globals())
+
+    def step() -> int:
+        model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=model.n_steps)
+        return venv.num_envs * model.n_steps
+
+    n, dt = _timed(step, seconds, warmup=1)
+    return n / dt
+
+
 def bench_pursuit(seconds: float) -> float | str:
     try:
         from pettingzoo.sisl import pursuit_v5

@@ -89,6 +89,43 @@ def legal_mask(cells, b, z, gx, gy):
     return m
 
 
+@nb.njit(cache=True)
+def _build_ring_table():
+    """Legal-move mask of a module for each of the 3^8 contents of its ring of 8 cells.
+
+    Ring cell j (``_RING[j]``) counts ``3^j`` times 0 (empty), 1 (obstacle) or 2 (module): the
+    legality rules only ever ask "empty?" and "module?" of those cells, so the table is exact.
+    """
+    table = np.empty(3**8, dtype=np.int64)
+    cells = np.zeros((1, 1, 3, 3), dtype=np.uint8)
+    for code in range(3**8):
+        rest = code
+        for j in range(8):
+            t = rest % 3
+            rest //= 3
+            cells[0, 0, 1 + _RING[j, 1], 1 + _RING[j, 0]] = EMPTY if t == 0 else (1 if t == 1 else MODULE)
+        cells[0, 0, 1, 1] = MODULE
+        table[code] = legal_mask(cells, 0, 0, 1, 1)
+    return table
+
+
+#: the ring round a module as (dx, dy), the order of the digits of a ring code
+_RING = np.array([(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)], dtype=np.int64)
+_POW3 = np.array([3**j for j in range(8)], dtype=np.int64)
+#: legal-move mask by ring code (:func:`ring_legal_mask`)
+RING_LEGAL = _build_ring_table()
+
+
+@nb.njit(inline="always")
+def ring_legal_mask(cells, b, z, gx, gy):
+    """:func:`legal_mask` by one table lookup on the ring's contents (8 reads, no branching)."""
+    code = 0
+    for j in range(8):
+        c = cells[b, z, gy + _RING[j, 1], gx + _RING[j, 0]] & 0x7F
+        code += _POW3[j] * ((c >= MODULE) * 2 + (c == 1))
+    return RING_LEGAL[code]
+
+
 @nb.njit(cache=True, inline="always")
 def match_rule(cells, b, z, gx, gy, forbid, rx, ry):
     """Index of the first rule whose tests hold at (gx, gy), or -1.

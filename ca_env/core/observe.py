@@ -60,11 +60,17 @@ def observe_one(cells, pos, x0, y0, b, i, radius, nbits, obs, mask, n_state_choi
     z = pos[b, i, 2]
     gx = pos[b, i, 0] - x0[b]
     gy = pos[b, i, 1] - y0
-    obs[:] = 0
-    for row in range(side):
+    for row in range(side):  # every channel written (no zeroing pass), as _encode would set it
         for col in range(side):
-            _encode(cells[b, z, gy + row - radius, gx + col - radius], obs, row, col, nbits)
-    legal = K.legal_mask(cells, b, z, gx, gy)
+            c = cells[b, z, gy + row - radius, gx + col - radius] & 0x7F
+            is_module = c >= MODULE
+            obs[CH_FREE, row, col] = c < MODULE and c != OBSTACLE
+            obs[CH_MODULE, row, col] = is_module
+            obs[CH_OBSTACLE, row, col] = c == OBSTACLE
+            s = c - MODULE if is_module else 0
+            for j in range(nbits):
+                obs[BASE_CHANNELS + j, row, col] = (s >> j) & 1
+    legal = K.ring_legal_mask(cells, b, z, gx, gy)
     for s in range(n_state_choices):
         for d in range(NUM_ACTIONS):
             mask[s * NUM_ACTIONS + d] = (legal >> d) & 1

@@ -65,7 +65,7 @@ def execute_actions(
         )
 
 
-@nb.njit(inline="always")
+@nb.njit(cache=True)
 def _round_of_world(
     b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
     tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,

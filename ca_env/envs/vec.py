@@ -21,13 +21,34 @@ from ca_env.envs.parallel import InvalidActionError, SeedStream
 from ca_env.envs.rendering import WorldPainter, check_render_mode
 
 
+class _NoInfo(dict):
+    """The info of a slot whose world did not end this step: empty and read-only.
+
+    One instance is shared by every such slot (no B*N dicts a step); writing to it raises
+    instead of leaking into every slot. SB3's wrappers copy before they add keys
+    (``VecMonitor``), or touch only the infos of finished slots, which are fresh dicts."""
+
+    def _refuse(self, *args: Any, **kwargs: Any) -> None:
+        raise TypeError("the info of a slot whose world did not end is shared and read-only; copy it first")
+
+    __setitem__ = __delitem__ = update = setdefault = pop = popitem = clear = __ior__ = _refuse  # type: ignore[assignment]
+
+
+NO_INFO: dict[str, Any] = _NoInfo()
+
+
 class LatticeVecEnv(VecEnv):
     """B lattice worlds as ``num_envs = B * N`` SB3 slots; slot ``b * N + i`` is module i of world b.
 
     * Observation per slot: the module's one-hot neighbourhood flattened, ``Box(0, 1, (C*k*k,), int8)``
       (the same numbers as the ParallelEnv's ``observation``, ``ravel()``-ed).
-    * Action per slot: ``Discrete(9 * num_states)``; ``env_method("action_masks")`` gives the
-      (num_envs, 9S) legal masks for sb3-contrib's MaskablePPO. Masked-out actions run as "stay".
+    * Action per slot: ``Discrete(9 * num_states)``; ``action_masks()`` and
+      ``env_method("action_masks")`` give the (num_envs, 9S) bool legal masks as one array (row i
+      is slot i's mask, so it is also the per-slot sequence SB3's contract asks for), which
+      sb3-contrib's MaskablePPO stacks. Masked-out actions run as "stay".
+    * Observations, rewards and dones are arrays end to end; ``infos`` is the list SB3 requires,
+      one shared read-only empty dict for every slot whose world did not end (no per-slot work
+      on such steps), fresh dicts for the slots of worlds that ended.
     * Reward per slot: its world's team reward for the round (see the ParallelEnv docstring).
     * Episode ends: every world truncates at ``max_cycles`` rounds (all together, since they
       start together) and, with ``terminate_on_split``, terminates on its own when it splits.
@@ -92,6 +113,12 @@ class LatticeVecEnv(VecEnv):
         arr = np.asarray(actions)
         if arr.shape == (self.num_envs, 1):
             arr = arr[:, 0]
+        if arr.shape == (self.num_envs,) and arr.dtype.kind in "iu":  # the common case: one check
+            arr = arr.astype(np.int64, copy=False)
+            if arr.size and (int(arr.min()) < 0 or int(arr.max()) >= self.config.num_actions):
+                self._refuse_range(arr)
+            self._actions = arr.reshape(self.num_worlds, self.modules)
+            return
         if arr.shape != (self.num_envs,):
             raise InvalidActionError(
                 f"actions must have shape ({self.num_envs},) = {self.num_worlds} worlds x {self.modules} modules, got {arr.shape}"
@@ -103,13 +130,15 @@ class LatticeVecEnv(VecEnv):
                     f"action {arr[k].item()!r} for {self._slot_name(k)} is not an integer"
                 )
         arr = arr.astype(np.int64, copy=False)
-        bad = (arr < 0) | (arr >= self.config.num_actions)
-        if bad.any():
-            k = int(np.argmax(bad))
-            raise InvalidActionError(
-                f"action {arr[k].item()!r} for {self._slot_name(k)} is outside Discrete({self.config.num_actions})"
-            )
+        if ((arr < 0) | (arr >= self.config.num_actions)).any():
+            self._refuse_range(arr)
         self._actions = arr.reshape(self.num_worlds, self.modules)
+
+    def _refuse_range(self, arr: np.ndarray) -> None:
+        k = int(np.argmax((arr < 0) | (arr >= self.config.num_actions)))
+        raise InvalidActionError(
+            f"action {arr[k].item()!r} for {self._slot_name(k)} is outside Discrete({self.config.num_actions})"
+        )
 
     def step_wait(self):
         if self._actions is None:
@@ -120,7 +149,7 @@ class LatticeVecEnv(VecEnv):
         self._actions = None
         truncated = (lat.steps >= self.max_cycles) & ~terminated
         done = terminated | truncated
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        infos: list[dict[str, Any]] = [NO_INFO] * self.num_envs
         if done.any():
             terminal = obs.copy()
             for b in np.flatnonzero(done):  # loop over finished worlds, not modules
@@ -156,10 +185,10 @@ class LatticeVecEnv(VecEnv):
         setattr(self, attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        idx = list(self._get_indices(indices))
-        if method_name == "action_masks":
+        if method_name == "action_masks":  # one array, not a list of rows (see the class docstring)
             masks = self.action_masks()
-            return list(masks[idx])
+            return masks if indices is None else masks[list(self._get_indices(indices))]  # type: ignore[return-value]
+        idx = list(self._get_indices(indices))
         result = getattr(self, method_name)(*method_args, **method_kwargs)
         return [result for _ in idx]
 
