@@ -20,7 +20,7 @@ from __future__ import annotations
 import hashlib
 import importlib.resources
 import importlib.util
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -173,37 +173,89 @@ def evaluate(policy: Policy, task: Task, seed: int, snapshot_every: int = 0) -> 
         return _evaluate(policy, task, seed, snapshot_every)
 
 
+def batches_seeds(policy: Policy) -> bool:
+    """Whether :func:`evaluate_seeds` plays all seeds of a cell in one batch for this policy:
+    a deterministic policy that is not a plain rule set (those run on the compiled Simulator,
+    one seed at a time, already fast); a sampled one draws per call, so batching would change
+    its draws, and it keeps one run per seed."""
+    return not uses_fast_path(policy) and policy.deterministic
+
+
+def evaluate_seeds(
+    policy: Policy, task: Task, seeds: Sequence[int], snapshot_every: int = 0
+) -> list[Evaluation]:
+    """``[evaluate(policy, task, s) for s in seeds]``, the same rows, faster where it can be.
+
+    Where :func:`batches_seeds` holds, one :class:`~ca_env.policies.runner.PolicyRunner` plays
+    every seed at once (world b on the schedule of seed ``seeds[b]``), so each batched policy
+    call covers all seeds: a learned network's forward pass is paid once a pass, not once a
+    pass per seed.
+    """
+    seeds = [int(s) for s in seeds]
+    if len(seeds) <= 1 or not batches_seeds(policy):
+        return [evaluate(policy, task, s, snapshot_every) for s in seeds]
+    from ca_env.policies.runner import PolicyRunner
+
+    config = task_config(task)
+    with _single_numba_thread():
+        runner = PolicyRunner(
+            policy,
+            shape=config.shape,
+            terrain=config.terrain,
+            scheduler=SCHEDULER,
+            seeds=seeds,
+            check_connectivity=True,
+            policy_seed=seeds[0],
+        )
+        return _trace(runner, "policy-runner", task, snapshot_every)
+
+
 def _evaluate(policy: Policy, task: Task, seed: int, snapshot_every: int) -> Evaluation:
     driver, evaluator = _make_driver(policy, task, seed)
+    return _trace(driver, evaluator, task, snapshot_every)[0]
+
+
+def _trace(driver: Any, evaluator: str, task: Task, snapshot_every: int) -> list[Evaluation]:
+    """Play the task's rounds on every world of ``driver`` and measure each world's trace."""
     world = driver.world
     rounds = task.rounds
-    n = world.modules
-    centroid = np.empty(rounds, dtype=np.float64)
-    min_x = np.empty(rounds, dtype=np.int64)
-    comps = np.empty(rounds, dtype=np.int64)
-    largest = np.empty(rounds, dtype=np.int64)
-    start = float(world.start_sum_x[0]) / n
-    snapshots = [(world.pos[0].copy(), world.state[0].copy())] if snapshot_every > 0 else []
+    n, batch = world.modules, world.batch
+    centroid = np.empty((batch, rounds), dtype=np.float64)
+    min_x = np.empty((batch, rounds), dtype=np.int64)
+    comps = np.empty((batch, rounds), dtype=np.int64)
+    largest = np.empty((batch, rounds), dtype=np.int64)
+    start = world.start_sum_x / n
+    snapshots: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(batch)]
+
+    def snap() -> None:
+        for b in range(batch):
+            snapshots[b].append((world.pos[b].copy(), world.state[b].copy()))
+
+    if snapshot_every > 0:
+        snap()
     for r in range(rounds):
         driver.run(1)
         world = driver.world  # a runner may replace arrays when the window grows
-        stats = world.stats[0]
-        centroid[r] = stats[K.S_SUM_X] / n
-        min_x[r] = world.pos[0, :, 0].min()
-        comps[r] = stats[K.S_COMPONENTS]
-        largest[r] = stats[K.S_LARGEST]
+        stats = world.stats
+        centroid[:, r] = stats[:, K.S_SUM_X] / n
+        min_x[:, r] = world.pos[:, :, 0].min(axis=1)
+        comps[:, r] = stats[:, K.S_COMPONENTS]
+        largest[:, r] = stats[:, K.S_LARGEST]
         if snapshot_every > 0 and ((r + 1) % snapshot_every == 0 or r + 1 == rounds):
-            snapshots.append((world.pos[0].copy(), world.state[0].copy()))
-    stats = world.stats[0]
-    deadlock = int(stats[K.S_DEADLOCK])
-    trace = Trace(
-        start_centroid_x=start,
-        centroid_x=centroid,
-        min_x=min_x,
-        components=comps,
-        largest=largest,
-        modules=n,
-        deadlock_round=None if deadlock < 0 else deadlock,
-        moves=int(stats[K.S_MOVES]),
-    )
-    return Evaluation(measure(trace, task.pass_x), evaluator, snapshots, world.terrain)
+            snap()
+    out = []
+    for b in range(batch):
+        stats = world.stats[b]
+        deadlock = int(stats[K.S_DEADLOCK])
+        trace = Trace(
+            start_centroid_x=float(start[b]),
+            centroid_x=centroid[b],
+            min_x=min_x[b],
+            components=comps[b],
+            largest=largest[b],
+            modules=n,
+            deadlock_round=None if deadlock < 0 else deadlock,
+            moves=int(stats[K.S_MOVES]),
+        )
+        out.append(Evaluation(measure(trace, task.pass_x), evaluator, snapshots[b], world.terrain))
+    return out

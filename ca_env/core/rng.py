@@ -7,6 +7,8 @@ advanced inside numba kernels in a reproducible, per-world way).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numba as nb
 import numpy as np
 
@@ -32,6 +34,14 @@ def seed_states(seed: int, count: int) -> np.ndarray:
             x, z = _splitmix64(x)
             out[b, k] = z
     return out
+
+
+def seed_states_each(seeds: Sequence[int]) -> np.ndarray:
+    """(len(seeds), 4) uint64 states: row b is world 0's stream of ``seed_states(seeds[b], ...)``,
+    so a batch of one world per seed plays each seed exactly as a single-world run would."""
+    if len(seeds) == 0:
+        raise ValueError("seeds must not be empty")
+    return np.concatenate([seed_states(int(s), 1) for s in seeds])
 
 
 class PyRng:

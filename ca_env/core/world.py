@@ -8,13 +8,14 @@ got wider than the window, so a robot walking east for ever costs the same per r
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import MAX_STATES, MODULE
-from ca_env.core.rng import seed_states
+from ca_env.core.rng import seed_states, seed_states_each
 from ca_env.core.terrain import Terrain, parse_terrain
 
 MAX_MODULES = 1_000_000
@@ -94,8 +95,15 @@ class WorldBatch:
         seed: int = 0,
         radius: tuple[int, int] = (2, 2),
         initial_state: int = 0,
+        seeds: Sequence[int] | None = None,
     ) -> WorldBatch:
-        """B copies of the start configuration, each with its own random stream."""
+        """B copies of the start configuration, each with its own random stream.
+
+        World b's stream comes from (seed, b); with ``seeds`` (then ``batch = len(seeds)``) it is
+        instead the stream a one-world batch seeded ``seeds[b]`` gets, so one batch can play
+        several seeds exactly as separate runs would (the benchmark's batched path)."""
+        if seeds is not None:
+            batch = len(seeds)
         shape = parse_shape(shape)
         terrain = parse_terrain(terrain) if isinstance(terrain, str) else terrain
         if batch < 1:
@@ -120,7 +128,7 @@ class WorldBatch:
             state=np.full((batch, shape.modules), initial_state, dtype=np.uint8),
             x0=np.full(batch, (shape.width - 1) // 2 - width // 2, dtype=np.int64),
             y0=y0,
-            rng=seed_states(seed, batch),
+            rng=seed_states(seed, batch) if seeds is None else seed_states_each(seeds),
             stats=np.zeros((batch, K.NUM_STATS), dtype=np.int64),
             start_sum_x=np.full(batch, int(start[:, 0].sum()), dtype=np.int64),
             radius_x=rx,

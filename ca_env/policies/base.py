@@ -42,6 +42,11 @@ class Policy(ABC):
     initial_state: int = 0
     #: True when act() ignores its rng (the same input always gives the same output)
     deterministic: bool = True
+    #: True when act() keeps nothing between calls either, so a decision is a function of the
+    #: module's neighbourhood alone: the runner may then remember decisions and ask the policy
+    #: only about neighbourhoods it has not seen (a learned network's forward pass shrinks to
+    #: the few new windows of a round)
+    pure: bool = False
 
     @abstractmethod
     def act(self, neighbourhoods: np.ndarray, legal: np.ndarray, rng: np.random.Generator) -> Decision:
@@ -55,6 +60,7 @@ class StayPolicy(Policy):
     """Never moves: the floor of the leaderboard (connected, but goes nowhere)."""
 
     name = "stay"
+    pure = True
 
     def act(self, neighbourhoods: np.ndarray, legal: np.ndarray, rng: np.random.Generator) -> Decision:
         m = len(legal)

@@ -32,6 +32,8 @@ class LearnedPolicy(Policy):
     too, exactly as they were in training.
     """
 
+    pure = True  # the network's output depends on the neighbourhood alone
+
     def __init__(
         self,
         model: Any,

@@ -16,6 +16,7 @@ gets fresh draws for deferred turns (same distribution, different stream).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numba as nb
@@ -147,7 +148,9 @@ class PolicyRunner:
 
     Same constructor arguments and summaries as :class:`~ca_env.core.simulator.Simulator`;
     with ``RulePolicy(rules)`` both produce identical trajectories from the same seed.
-    ``policy_seed`` seeds the generator handed to stochastic policies.
+    ``policy_seed`` seeds the generator handed to stochastic policies. ``seeds`` (instead of
+    ``batch`` and ``seed``) gives world b the schedule of a one-world run seeded ``seeds[b]``:
+    for a deterministic policy, world b then plays exactly that run.
     """
 
     def __init__(
@@ -161,6 +164,7 @@ class PolicyRunner:
         check_connectivity: bool = True,
         log_capacity: int = 0,
         policy_seed: int | None = None,
+        seeds: Sequence[int] | None = None,
     ) -> None:
         self.policy = policy if isinstance(policy, Policy) else make_policy(str(policy))
         if scheduler not in SCHEDULERS:
@@ -175,12 +179,19 @@ class PolicyRunner:
             seed=seed,
             radius=(reach, reach),
             initial_state=self.policy.initial_state,
+            seeds=seeds,
         )
+        batch = self.world.batch
         self.rng = np.random.default_rng(seed if policy_seed is None else policy_seed)
         self.rule_names: tuple[str, ...] = getattr(getattr(self.policy, "rules", None), "rule_names", ())
         self.rule_counts = np.zeros((batch, len(self.rule_names)), dtype=np.int64)
         self.log = np.zeros((batch, log_capacity, 4), dtype=np.int64)
         self.policy_calls = 0
+        #: decisions by neighbourhood (window bytes + legal mask), for pure deterministic policies
+        self._memo: dict[bytes, tuple[int, int, int]] | None = (
+            {} if self.policy.deterministic and self.policy.pure else None
+        )
+        self._memo_rules = bool(self.rule_names)
         w = self.world
         self._stamp = np.full(w.cells.shape, -1, dtype=np.int64)
         self._pass_id = 0
@@ -202,10 +213,46 @@ class PolicyRunner:
         obs = np.empty((len(b_idx), 2 * r + 1, 2 * r + 1), dtype=np.uint8)
         legal = np.empty(len(b_idx), dtype=np.int64)
         gather_neighbourhoods(w.cells, w.pos, w.x0, w.y0, b_idx, i_idx, r, obs, legal)
-        decision = self.policy.act(obs, legal, self.rng)
-        self.policy_calls += 1
-        moves = np.asarray(decision.moves, dtype=np.int64)
-        new_states = np.asarray(decision.new_states, dtype=np.int64)
+        if self._memo is not None:
+            moves, new_states, rules = self._remembered(obs, legal)
+        else:
+            decision = self.policy.act(obs, legal, self.rng)
+            self.policy_calls += 1
+            moves, new_states, rules = decision.moves, decision.new_states, decision.rules
+        return self._checked(b_idx, i_idx, moves, new_states, rules)
+
+    def _remembered(self, obs: np.ndarray, legal: np.ndarray):
+        """The decisions of a pure deterministic policy, asking it only about unseen windows."""
+        memo = self._memo
+        assert memo is not None
+        m = len(legal)
+        if m == 0:
+            return legal[:0], legal[:0], None
+        keys = np.concatenate([obs.reshape(m, -1), legal.astype("<u2").view(np.uint8).reshape(m, 2)], axis=1)
+        keys = np.ascontiguousarray(keys).view(np.dtype((np.void, keys.shape[1]))).ravel()
+        uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        found = [memo.get(u.tobytes()) for u in uniq]
+        new = [j for j, f in enumerate(found) if f is None]
+        if new:
+            at = first[new]
+            decision = self.policy.act(obs[at], legal[at], self.rng)
+            self.policy_calls += 1
+            d_rules = decision.rules
+            for q, j in enumerate(new):
+                found[j] = entry = (
+                    int(decision.moves[q]),
+                    int(decision.new_states[q]),
+                    -1 if d_rules is None else int(d_rules[q]),
+                )
+                memo[uniq[j].tobytes()] = entry
+        table = np.array(found, dtype=np.int64).reshape(len(uniq), 3)[inverse.ravel()]
+        rules = table[:, 2] if self._memo_rules else None
+        return table[:, 0], table[:, 1], rules
+
+    def _checked(self, b_idx: np.ndarray, i_idx: np.ndarray, moves, new_states, rules):
+        """Validate a policy's answer for the modules (b_idx, i_idx)."""
+        moves = np.asarray(moves, dtype=np.int64)
+        new_states = np.asarray(new_states, dtype=np.int64)
         if moves.shape != (len(b_idx),) or new_states.shape != (len(b_idx),):
             raise ValueError(
                 f"policy {self.policy.name} returned moves {moves.shape} / states {new_states.shape} "
@@ -221,7 +268,7 @@ class PolicyRunner:
             raise ValueError(
                 f"policy {self.policy.name} chose a state outside 0..{self.policy.num_states - 1}"
             )
-        return moves, new_states, decision.rules
+        return moves, new_states, rules
 
     def _count_rules(self, b_idx: np.ndarray, rules: np.ndarray | None, executed: np.ndarray) -> None:
         """Moves per rule, for rule-set policies: only decisions that were carried out count."""

@@ -61,6 +61,7 @@ class LookupTablePolicy(Policy):
     """A stateless 3x3 policy as a table: one move per neighbourhood."""
 
     radius = 1
+    pure = True
 
     def __init__(self, moves: np.ndarray, name: str = "table") -> None:
         moves = np.asarray(moves, dtype=np.int64)
