@@ -68,21 +68,27 @@ def build_c_loop(workdir: Path) -> Path | None:
 
 
 def time_c(exe: Path, shape: str, seconds: float) -> tuple[float, float]:
-    """(module-updates per second, velocity) of the C loop, run for about ``seconds``."""
+    """(module-updates per second, velocity) of the C loop, runs totalling about ``seconds``.
+
+    Its lattice is 8000 columns wide, so one run is capped to rounds the robot cannot walk off
+    (the caterpillar's speed is at most 1/(3h+1) a round) and runs are repeated instead."""
     w, h = (int(v) for v in shape.split("x"))
-    rounds = 64
-    while True:
-        start = time.perf_counter()
+    cap = int(0.8 * (8000 - 20 - w) * (3 * h + 1))
+    rounds, updates, busy, vel = 64, 0.0, 0.0, float("nan")
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
         out = subprocess.run(
             [str(exe), str(w), str(h), str(rounds)], capture_output=True, text=True, check=True
         )
-        if time.perf_counter() - start > seconds:
-            break
-        rounds *= 2
-    m = re.search(r"([\d.]+)M module-updates/s, velocity ([-\d.]+)", out.stdout)
-    if m is None:
-        raise RuntimeError(f"unexpected output of the C loop: {out.stdout!r}")
-    return float(m[1]) * 1e6, float(m[2])
+        m = re.search(r"([\d.]+)M module-updates/s, velocity ([-\d.]+)", out.stdout)
+        if m is None:
+            raise RuntimeError(f"unexpected output of the C loop: {out.stdout!r}")
+        done = float(w * h * rounds)
+        updates += done
+        busy += done / (float(m[1]) * 1e6)
+        vel = float(m[2])
+        rounds = min(rounds * 2, cap)
+    return updates / busy, vel
 
 
 def time_reference(shape: str, seconds: float) -> float:

@@ -7,6 +7,10 @@
   on the calling thread (the default) and on numba's thread team (``parallel=True``, whose speed
   depends on ``OMP_WAIT_POLICY`` and on what else runs on the cores: run it with and without
   ``OMP_WAIT_POLICY=passive``).
+* The MaskablePPO path, 64 x 50 slots on one thread: sb3-contrib's ``get_action_masks(env)``
+  then ``env.step`` (the env's side of ``collect_rollouts``), per wall-clock and per CPU second
+  of this process (on a loaded machine the CPU figure is the one that says what the code costs);
+  and the whole ``MaskablePPO.collect_rollouts`` with its network, for scale.
 * ``pettingzoo.sisl.pursuit_v5`` parallel API (8 pursuers; v4 is deprecated in pettingzoo 1.27),
   uniformly random actions; needs pygame and scipy (``pip install 'pettingzoo[sisl]'``).
 
@@ -77,7 +81,7 @@ def bench_vec(seconds: float, worlds: int = 64, parallel: bool = False) -> float
     return n / dt
 
 
-def bench_maskable_path(seconds: float, worlds: int = 64) -> float:
+def bench_maskable_path(seconds: float, worlds: int = 64) -> tuple[float, float]:
     """The env side of MaskablePPO's rollout collection, call for call: sb3-contrib's
     ``get_action_masks(env)`` (``np.stack(env.env_method("action_masks"))``), then
     ``env.step(actions)`` (random legal actions stand in for the network)."""
@@ -91,8 +95,9 @@ def bench_maskable_path(seconds: float, worlds: int = 64) -> float:
         venv.step(_masked_random(get_action_masks(venv), rng))
         return venv.num_envs
 
-    n, dt = _timed(step, seconds)
-    return n / dt
+    cpu = time.process_time()
+    n, dt = _timed(step, seconds, warmup=0)
+    return n / dt, n / (time.process_time() - cpu)  # wall, and CPU time of this process
 
 
 def bench_maskable_collect(seconds: float, worlds: int = 64) -> float:
@@ -149,6 +154,10 @@ def main() -> None:
         "vec_env_64x50_threads": bench_vec(args.seconds, parallel=True),
         "pursuit_v5": bench_pursuit(args.seconds),
     }
+    maskable_wall, maskable_cpu = bench_maskable_path(args.seconds)
+    results["vec_env_64x50_maskable_path"] = maskable_wall
+    results["vec_env_64x50_maskable_path_per_cpu_s"] = maskable_cpu
+    results["maskable_ppo_collect_rollouts_64x50"] = bench_maskable_collect(args.seconds)
     meta = {
         "numba_threads": numba.get_num_threads(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
@@ -165,7 +174,8 @@ def main() -> None:
     pursuit = results["pursuit_v5"]
     if isinstance(pursuit, float):
         print(f"ParallelEnv / pursuit per agent-step: {results['parallel_env_10x5'] / pursuit:.1f}x")
-    print(f"VecEnv target 1,000,000: {'met' if results['vec_env_64x50'] >= 1e6 else 'NOT met'}")
+    for key in ("vec_env_64x50_maskable_path", "vec_env_64x50_maskable_path_per_cpu_s"):
+        print(f"{key} target 5,000,000: {'met' if results[key] >= 5e6 else 'NOT met'}")
     print(
         f"numba threads {meta['numba_threads']} (OMP_WAIT_POLICY {meta['omp_wait_policy']}), "
         f"cpus {meta['cpu_count']}, load average {tuple(round(x, 2) for x in meta['load_average'])}"

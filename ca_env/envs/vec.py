@@ -57,9 +57,8 @@ class LatticeVecEnv(VecEnv):
     * ``seed(s)`` takes effect at the next ``reset()``: world b then uses the stream of (s, b),
       the same one a ``Simulator(..., batch=B, seed=s)`` gives world b.
     * ``parallel=False`` (the default) steps the worlds on the calling thread; ``True`` uses
-      numba's thread team. On this 2-core box, shared with other work, one thread gave about
-      2.8M agent-steps/s and the thread team 0.4M with OpenMP's default spinning wait, 3.2M with
-      ``OMP_WAIT_POLICY=passive`` set before start-up (``benchmarks/bench_env.py``).
+      numba's thread team (set ``OMP_WAIT_POLICY=passive`` before start-up on shared cores).
+      Figures: ``benchmarks/bench_env.py`` and ``docs/speed.md``.
     """
 
     def __init__(
