@@ -7,6 +7,10 @@
   on the calling thread (the default) and on numba's thread team (``parallel=True``, whose speed
   depends on ``OMP_WAIT_POLICY`` and on what else runs on the cores: run it with and without
   ``OMP_WAIT_POLICY=passive``).
+* The MaskablePPO path, 64 x 50 slots on one thread: sb3-contrib's ``get_action_masks(env)``
+  then ``env.step`` (the env's side of ``collect_rollouts``), per wall-clock and per CPU second
+  of this process (on a loaded machine the CPU figure is the one that says what the code costs);
+  and the whole ``MaskablePPO.collect_rollouts`` with its network, for scale.
 * ``pettingzoo.sisl.pursuit_vN`` parallel API (8 pursuers), the newest version the installed
   pettingzoo ships (v5 in 1.27, v6 in 1.28, which turned v5 into a stub that raises), picked at
   run time; uniformly random actions; needs pygame and scipy (``pip install 'pettingzoo[sisl]'``).
@@ -83,6 +87,45 @@ def bench_vec(seconds: float, worlds: int = 64, parallel: bool = False) -> float
     return n / dt
 
 
+def bench_maskable_path(seconds: float, worlds: int = 64) -> tuple[float, float]:
+    """The env side of MaskablePPO's rollout collection, call for call: sb3-contrib's
+    ``get_action_masks(env)`` (``np.stack(env.env_method("action_masks"))``), then
+    ``env.step(actions)`` (random legal actions stand in for the network)."""
+    from sb3_contrib.common.maskable.utils import get_action_masks
+
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="10x5", num_worlds=worlds, seed=0, max_cycles=500)
+    venv.reset()
+    rng = np.random.default_rng(0)
+
+    def step() -> int:
+        venv.step(_masked_random(get_action_masks(venv), rng))
+        return venv.num_envs
+
+    cpu = time.process_time()
+    n, dt = _timed(step, seconds, warmup=0)
+    return n / dt, n / (time.process_time() - cpu)  # wall, and CPU time of this process
+
+
+def bench_maskable_collect(seconds: float, worlds: int = 64) -> float:
+    """Whole ``MaskablePPO.collect_rollouts`` (network forward, buffer, SB3's per-slot info loop
+    included) on one thread: what training actually gets, for scale."""
+    import torch
+    from sb3_contrib import MaskablePPO
+
+    torch.set_num_threads(1)
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="10x5", num_worlds=worlds, seed=0, max_cycles=500)
+    model = MaskablePPO("MlpPolicy", venv, n_steps=16, batch_size=256, device="cpu", seed=0)
+    _, callback = model._setup_learn(10**9, callback=None)
+    callback.on_training_start(locals(), globals())
+
+    def step() -> int:
+        model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=model.n_steps)
+        return venv.num_envs * model.n_steps
+
+    n, dt = _timed(step, seconds, warmup=1)
+    return n / dt
+
+
 def pursuit_version() -> str | None:
     """The newest ``pursuit_vN`` module the installed pettingzoo ships, e.g. "pursuit_v6"."""
     try:
@@ -137,6 +180,10 @@ def main() -> None:
         "pursuit": pursuit,
         "pursuit_version": version,
     }
+    maskable_wall, maskable_cpu = bench_maskable_path(args.seconds)
+    results["vec_env_64x50_maskable_path"] = maskable_wall
+    results["vec_env_64x50_maskable_path_per_cpu_s"] = maskable_cpu
+    results["maskable_ppo_collect_rollouts_64x50"] = bench_maskable_collect(args.seconds)
     meta = {
         "numba_threads": numba.get_num_threads(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
@@ -157,6 +204,9 @@ def main() -> None:
     if isinstance(pursuit, float) and isinstance(parallel, float):
         print(f"ParallelEnv / {version} per agent-step: {parallel / pursuit:.1f}x")
     print(f"VecEnv target 1,000,000: {'met' if isinstance(vec, float) and vec >= 1e6 else 'NOT met'}")
+    for key in ("vec_env_64x50_maskable_path", "vec_env_64x50_maskable_path_per_cpu_s"):
+        value = results[key]
+        print(f"{key} target 5,000,000: {'met' if isinstance(value, float) and value >= 5e6 else 'NOT met'}")
     print(
         f"numba threads {meta['numba_threads']} (OMP_WAIT_POLICY {meta['omp_wait_policy']}), "
         f"cpus {meta['cpu_count']}, load average {tuple(round(x, 2) for x in meta['load_average'])}"

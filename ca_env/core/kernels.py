@@ -89,6 +89,43 @@ def legal_mask(cells, b, z, gx, gy):
     return m
 
 
+@nb.njit(cache=True)
+def _build_ring_table():
+    """Legal-move mask of a module for each of the 3^8 contents of its ring of 8 cells.
+
+    Ring cell j (``_RING[j]``) counts ``3^j`` times 0 (empty), 1 (obstacle) or 2 (module): the
+    legality rules only ever ask "empty?" and "module?" of those cells, so the table is exact.
+    """
+    table = np.empty(3**8, dtype=np.int64)
+    cells = np.zeros((1, 1, 3, 3), dtype=np.uint8)
+    for code in range(3**8):
+        rest = code
+        for j in range(8):
+            t = rest % 3
+            rest //= 3
+            cells[0, 0, 1 + _RING[j, 1], 1 + _RING[j, 0]] = EMPTY if t == 0 else (1 if t == 1 else MODULE)
+        cells[0, 0, 1, 1] = MODULE
+        table[code] = legal_mask(cells, 0, 0, 1, 1)
+    return table
+
+
+#: the ring round a module as (dx, dy), the order of the digits of a ring code
+_RING = np.array([(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)], dtype=np.int64)
+_POW3 = np.array([3**j for j in range(8)], dtype=np.int64)
+#: legal-move mask by ring code (:func:`ring_legal_mask`)
+RING_LEGAL = _build_ring_table()
+
+
+@nb.njit(inline="always")
+def ring_legal_mask(cells, b, z, gx, gy):
+    """:func:`legal_mask` by one table lookup on the ring's contents (8 reads, no branching)."""
+    code = 0
+    for j in range(8):
+        c = cells[b, z, gy + _RING[j, 1], gx + _RING[j, 0]] & 0x7F
+        code += _POW3[j] * ((c >= MODULE) * 2 + (c == 1))
+    return RING_LEGAL[code]
+
+
 @nb.njit(cache=True, inline="always")
 def match_rule(cells, b, z, gx, gy, forbid, rx, ry):
     """Index of the first rule whose tests hold at (gx, gy), or -1.
@@ -127,6 +164,43 @@ def match_rule(cells, b, z, gx, gy, forbid, rx, ry):
         if hit == 0:
             return r
     return -1
+
+
+@nb.njit(cache=True, inline="always")
+def match_plan(cells, b, z, gx, gy, offsets, kill, all_rules):
+    """:func:`match_rule` by a :class:`~ca_env.core.rules.MatchPlan`: same answer, cell by cell.
+
+    Each cell read drops the rules its category rules out; the first cells are those every
+    rule needs free, so a boxed-in module (most of a robot) costs a few reads, not the window.
+    """
+    alive = all_rules
+    zero = np.uint64(0)
+    for j in range(offsets.shape[0]):
+        alive &= ~kill[j, cells[b, z, gy + offsets[j, 1], gx + offsets[j, 0]] & 7]
+        if alive == zero:
+            return -1
+    return _lowest_bit(alive)
+
+
+@nb.njit(inline="always")
+def _lowest_bit(mask):
+    r = 0
+    while (mask >> np.uint64(r)) & np.uint64(1) == np.uint64(0):
+        r += 1
+    return r
+
+
+@nb.njit(inline="always")
+def _match_flat(flat, base, deltas, kill, all_rules):
+    """:func:`match_plan` on the flattened cells: ``base`` the module's flat index, ``deltas``
+    the plan's offsets as flat steps (one add and one load a cell: the hot loop)."""
+    alive = all_rules
+    zero = np.uint64(0)
+    for j in range(deltas.shape[0]):
+        alive &= ~kill[j, flat[base + deltas[j]] & 7]
+        if alive == zero:
+            return -1
+    return _lowest_bit(alive)
 
 
 _ALL27 = (1 << 27) - 1
@@ -444,18 +518,35 @@ def run_rule_rounds(
     tmap,
     tx0,
     ty0,
+    offsets,
+    kill,
+    all_rules,
+    use_plan,
 ):
-    """Run every world until ``stats[b, S_ROUNDS] == target_rounds`` or its window must grow."""
+    """Run every world until ``stats[b, S_ROUNDS] == target_rounds`` or its window must grow.
+
+    ``offsets``, ``kill``, ``all_rules`` are the rule set's :class:`~ca_env.core.rules.MatchPlan`
+    (turns under round-robin and async match by it when ``use_plan``); ``forbid`` serves the rest.
+    """
     n_worlds = pos.shape[0]
     n = pos.shape[1]
     moves_only = True
     for k in range(moves.shape[0]):
         if moves[k] == 0:
             moves_only = False
+    depth = cells.shape[1]
+    height = cells.shape[2]
+    width = cells.shape[3]
+    flat = cells.reshape(-1)  # a view: the plan path reads cells by flat index
+    deltas = np.empty(offsets.shape[0], dtype=np.int64)
+    for j in range(offsets.shape[0]):
+        deltas[j] = offsets[j, 1] * width + offsets[j, 0]
     for b in nb.prange(n_worlds):
         if stats[b, S_STATUS] != STATUS_OK:
             continue
         order = np.empty(n, dtype=np.int64)
+        where = np.empty(n, dtype=np.int64)  # plan path: flat index of each module's cell
+        where_x0 = x0[b] - 1  # the window column ``where`` was computed for (none yet)
         wpos = np.empty((1, n, 3), dtype=np.int64)
         stack = np.empty(n, dtype=np.int64)
         actions = np.zeros(n, dtype=np.int64)
@@ -474,15 +565,33 @@ def run_rule_rounds(
                 else:
                     for step in range(n):
                         order[step] = rng_bounded(s, n)
-                for step in range(n):
-                    i = order[step]
-                    k = _fire(
-                        cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry,
-                        rule_counts, moves_only,
-                    )  # fmt: skip
-                    if k >= 0:
-                        matched += 1
-                        _log(log, stats, b, rnd, step, i, k)
+                if use_plan:
+                    if where_x0 != x0[b]:  # first round of the call, or the window moved
+                        where_x0 = x0[b]
+                        for i in range(n):
+                            where[i] = ((b * depth + pos[b, i, 2]) * height + pos[b, i, 1] - y0) * width + (
+                                pos[b, i, 0] - where_x0
+                            )
+                    for step in range(n):
+                        i = order[step]
+                        k = _match_flat(flat, where[i], deltas, kill, all_rules)
+                        if k >= 0:
+                            d = moves[k]
+                            apply_move(cells, pos, state, stats, x0, y0, b, i, d, set_states[k])
+                            where[i] += _DIRS[d, 1] * width + _DIRS[d, 0]
+                            rule_counts[b, k] += 1
+                            matched += 1
+                            _log(log, stats, b, rnd, step, i, k)
+                else:
+                    for step in range(n):
+                        i = order[step]
+                        k = _fire(
+                            cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry,
+                            rule_counts, moves_only,
+                        )  # fmt: skip
+                        if k >= 0:
+                            matched += 1
+                            _log(log, stats, b, rnd, step, i, k)
                 # under round-robin every module was tried on the current state; async may
                 # have missed the modules that could still act
                 deadlocked = matched == 0 and (

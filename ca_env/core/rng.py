@@ -7,6 +7,8 @@ advanced inside numba kernels in a reproducible, per-world way).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numba as nb
 import numpy as np
 
@@ -32,6 +34,14 @@ def seed_states(seed: int, count: int) -> np.ndarray:
             x, z = _splitmix64(x)
             out[b, k] = z
     return out
+
+
+def seed_states_each(seeds: Sequence[int]) -> np.ndarray:
+    """(len(seeds), 4) uint64 states: row b is world 0's stream of ``seed_states(seeds[b], ...)``,
+    so a batch of one world per seed plays each seed exactly as a single-world run would."""
+    if len(seeds) == 0:
+        raise ValueError("seeds must not be empty")
+    return np.concatenate([seed_states(int(s), 1) for s in seeds])
 
 
 class PyRng:
@@ -93,10 +103,30 @@ def rng_bounded(s, n):
 
 @nb.njit(cache=True)
 def rng_permute(s, order):
-    """Fisher-Yates shuffle of ``order`` (already filled) in place; same draws as PyRng."""
+    """Fisher-Yates shuffle of ``order`` (already filled) in place; same draws as PyRng.
+
+    :func:`rng_next` written out on locals: the state stays in registers for the whole
+    shuffle instead of going through memory at every draw (the shuffle is a large part of a
+    round of a mostly idle robot)."""
     n = order.shape[0]
+    s0 = s[0]
+    s1 = s[1]
+    s2 = s[2]
+    s3 = s[3]
     for i in range(n - 1, 0, -1):
-        j = rng_bounded(s, i + 1)
+        result = _rotl(s1 * np.uint64(5), 7) * np.uint64(9)
+        t = s1 << np.uint64(17)
+        s2 ^= s0
+        s3 ^= s1
+        s1 ^= s2
+        s0 ^= s3
+        s2 ^= t
+        s3 = _rotl(s3, 45)
+        j = np.int64(((result >> np.uint64(32)) * np.uint64(i + 1)) >> np.uint64(32))
         tmp = order[i]
         order[i] = order[j]
         order[j] = tmp
+    s[0] = s0
+    s[1] = s1
+    s[2] = s2
+    s[3] = s3

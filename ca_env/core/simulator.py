@@ -133,6 +133,7 @@ class Simulator:
     def _run_to(self, target: int) -> None:
         """Run the kernel until every world has ``target`` rounds, growing windows as asked."""
         w, r = self.world, self.tables
+        plan = r.plan
         while True:
             K.run_rule_rounds(
                 w.cells,
@@ -155,6 +156,10 @@ class Simulator:
                 w.tmap,
                 w.terrain.x_min,
                 w.terrain.y_min,
+                plan.offsets,
+                plan.kill,
+                np.uint64(plan.all_rules),
+                plan.usable,
             )
             if not w.handle_growth():
                 break
