@@ -166,7 +166,11 @@ def main() -> None:
         say(f"{'40x20':>7} core without the connectivity check: {nc_rate / 1e6:.1f}M")
         if old_affinity is not None:
             os.sched_setaffinity(0, old_affinity)
-    # 2. threads: batch 256, one thread then several, back to back
+    # 2. threads: batch 256, one thread then several, back to back (at most the thread team numba
+    # was started with: NUMBA_NUM_THREADS=1, as `make test` sets it, leaves one)
+    if args.threads > numba.config.NUMBA_NUM_THREADS:
+        say(f"# --threads {args.threads} > NUMBA_NUM_THREADS={numba.config.NUMBA_NUM_THREADS}: using that")
+        args.threads = numba.config.NUMBA_NUM_THREADS
     say(f"\n# batch 256: one thread against {args.threads} (all cores unpinned)")
     say(f"{'robot':>7}{'run':>5}{'1 thread':>10}{f'{args.threads} threads':>12}{'speed-up':>10}")
     out["threads"] = {}
