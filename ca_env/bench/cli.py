@@ -9,13 +9,22 @@ import sys
 import time
 from pathlib import Path
 
+#: the suite every subcommand uses unless told otherwise (``ca_env.bench.suite.DEFAULT_SUITE``;
+#: repeated here so that ``ca-env --help`` does not load numba)
+DEFAULT_SUITE = "v1"
+
 
 class CliError(ValueError):
     """A bad ``ca-env bench`` command line: printed as one line, exit status 2."""
 
 
-DEFAULT_DB = "leaderboard/results.sqlite"
-DEFAULT_OUT = "leaderboard"
+#: where ``bench run`` writes by default: an ignored folder, so a run leaves the checkout clean
+DEFAULT_DB = "out/leaderboard/results.sqlite"
+DEFAULT_OUT = "out/leaderboard"
+#: the committed leaderboard (``make leaderboard`` refreshes it); ``show``/``report`` read it
+#: when no run has written ``DEFAULT_DB`` yet
+COMMITTED_DB = "leaderboard/results.sqlite"
+COMMITTED_OUT = "leaderboard"
 
 
 def add_bench_parser(sub: argparse._SubParsersAction) -> None:
@@ -27,7 +36,7 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     bsub = p.add_subparsers(dest="bench_command", required=True)
 
     run = bsub.add_parser("run", help="evaluate the cells not stored yet, then write the leaderboard")
-    run.add_argument("--suite", default="v0", help="suite version (default v0)")
+    run.add_argument("--suite", default=DEFAULT_SUITE, help=f"suite version (default {DEFAULT_SUITE})")
     run.add_argument(
         "--policy",
         action="append",
@@ -36,6 +45,13 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
         "repeat for several (default: every reference policy present)",
     )
     run.add_argument("--tasks", nargs="+", metavar="TASK", help="only these tasks of the suite")
+    run.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        metavar="SEED",
+        help="only these seeds of each task (a budget for slow policies: the board marks them incomplete)",
+    )
     run.add_argument("--db", default=DEFAULT_DB, help=f"results database (default {DEFAULT_DB})")
     run.add_argument("--out", default=DEFAULT_OUT, help=f"leaderboard directory (default {DEFAULT_OUT})")
     run.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
@@ -65,15 +81,23 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     run.set_defaults(handler=cmd_run)
 
     show = bsub.add_parser("show", help="print the ranked table from the database")
-    show.add_argument("--suite", default="v0")
-    show.add_argument("--db", default=DEFAULT_DB)
+    show.add_argument("--suite", default=DEFAULT_SUITE, help=f"suite version (default {DEFAULT_SUITE})")
+    show.add_argument(
+        "--db",
+        default=None,
+        help=f"results database (default {DEFAULT_DB}, else the committed {COMMITTED_DB})",
+    )
     show.add_argument("--json", action="store_true", help="print the board as one JSON object")
     show.set_defaults(handler=cmd_show)
 
     report = bsub.add_parser("report", help="rewrite the leaderboard files from the database")
-    report.add_argument("--suite", default="v0")
-    report.add_argument("--db", default=DEFAULT_DB)
-    report.add_argument("--out", default=DEFAULT_OUT)
+    report.add_argument("--suite", default=DEFAULT_SUITE, help=f"suite version (default {DEFAULT_SUITE})")
+    report.add_argument(
+        "--db",
+        default=None,
+        help=f"results database (default {DEFAULT_DB}, else the committed {COMMITTED_DB})",
+    )
+    report.add_argument("--out", default=DEFAULT_OUT, help=f"leaderboard directory (default {DEFAULT_OUT})")
     report.add_argument("--no-gifs", action="store_true")
     report.set_defaults(handler=cmd_report)
 
@@ -96,12 +120,21 @@ def _open(db: str, readonly: bool):
         raise CliError(str(exc)) from None
 
 
+def _read_db(db: str | None) -> str:
+    """``--db`` as given, else the last run's database, else the committed leaderboard's."""
+    if db is not None:
+        return db
+    return DEFAULT_DB if Path(DEFAULT_DB).exists() else COMMITTED_DB
+
+
 def _command_line(args: argparse.Namespace) -> str:
     parts = ["ca-env", "bench", "run", "--suite", args.suite]
     for p in args.policy or []:
         parts += ["--policy", p]
     if args.tasks:
         parts += ["--tasks", *args.tasks]
+    if args.seeds:
+        parts += ["--seeds", *map(str, args.seeds)]
     return shlex.join(parts)
 
 
@@ -138,6 +171,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 backend=args.backend,
                 address=args.address,
                 max_retries=args.max_retries,
+                seeds=args.seeds,
             )
         except DatabaseError as exc:
             raise CliError(str(exc)) from None
@@ -173,7 +207,7 @@ def cmd_show(args: argparse.Namespace) -> int:
     from ca_env.bench.store import DatabaseError
 
     suite = _suite(args.suite)
-    with _open(args.db, readonly=True) as store:
+    with _open(_read_db(args.db), readonly=True) as store:
         try:
             store.check_suite(suite.version, suite.hash)
         except DatabaseError as exc:
@@ -215,7 +249,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from ca_env.bench.report import build_board, write_report
 
     suite = _suite(args.suite)
-    with _open(args.db, readonly=True) as store:
+    with _open(_read_db(args.db), readonly=True) as store:
         board = build_board(suite, store.rows(suite.version))
     files = write_report(
         board, Path(args.out), f"ca-env bench run --suite {suite.version}", gifs=not args.no_gifs

@@ -21,6 +21,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from ca_env.bench.identity import canonical_spec
 from ca_env.bench.protocol import SCHEDULER, evaluate, policy_digest, resolve_policy, uses_fast_path
 from ca_env.bench.store import ResultStore
 from ca_env.bench.suite import Suite
@@ -97,15 +98,28 @@ def evaluate_cell(suite: Suite, cell: Cell) -> dict[str, Any]:
     }
 
 
-def plan_cells(suite: Suite, policies: Sequence[str], tasks: Sequence[str] | None = None) -> list[Cell]:
-    """Every cell of the suite for these policies (tasks: all, or the names given, suite order)."""
+def plan_cells(
+    suite: Suite,
+    policies: Sequence[str],
+    tasks: Sequence[str] | None = None,
+    seeds: Sequence[int] | None = None,
+) -> list[Cell]:
+    """Every cell of the suite for these policies (tasks: all, or the names given, suite order;
+    seeds: each task's, or those of them given: a budget for slow policies)."""
     names = [t.name for t in suite.tasks]
     if tasks:
         unknown = [t for t in tasks if t not in names]
         if unknown:
             raise KeyError(f"suite {suite.version} has no task {unknown[0]!r} (tasks: {', '.join(names)})")
         names = [n for n in names if n in set(tasks)]
-    return [Cell(p, n, s) for n in names for p in policies for s in suite.task(n).seeds]
+    keep = set(seeds) if seeds is not None else None
+    return [
+        Cell(p, n, s)
+        for n in names
+        for p in policies
+        for s in suite.task(n).seeds
+        if keep is None or s in keep
+    ]
 
 
 def _cost(suite: Suite, cell: Cell, compiled: bool) -> float:
@@ -128,23 +142,27 @@ def run_suite(
     address: str | None = None,
     max_retries: int = 1,
     cell_fn: Callable[[Suite, Cell], dict[str, Any]] = evaluate_cell,
+    seeds: Sequence[int] | None = None,
 ) -> dict[str, int]:
     """Evaluate the cells not stored yet (or stored for another policy digest) and store them.
 
     ``backend``: "process" (a local process pool of ``workers``; a cell error aborts the run) or
     "ray" (one Ray task per cell, local or on the cluster at ``address``; a cell that fails or
     loses its worker is retried ``max_retries`` times, then recorded in the store's failures).
-    ``cell_fn`` evaluates one cell (tests substitute one that crashes).
+    ``cell_fn`` evaluates one cell (tests substitute one that crashes). ``seeds``: only these
+    seeds of each task (a budget; the board marks the policy incomplete).
     Returns counts: ``planned``, ``skipped`` (already stored), ``evaluated`` (rows written) and,
     for the Ray backend, ``failed`` (cells recorded as failed).
     """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     store.check_suite(suite.version, suite.hash)
+    # one spelling per runner spec: an absolute path and a relative one are one policy's rows
+    policies = list(dict.fromkeys(canonical_spec(p) for p in policies))
     digests = {p: policy_digest(p) for p in policies}
     # fail early on a bad spec, before any worker starts
     compiled = {p: uses_fast_path(resolve_policy(p)) for p in policies}
-    cells = plan_cells(suite, policies, tasks)
+    cells = plan_cells(suite, policies, tasks, seeds)
     stored = store.stored_cells(suite.version)
     todo = [c for c in cells if rerun or stored.get((c.policy, c.task, c.seed)) != digests[c.policy]]
     common = {"git_commit": git_commit(), "hardware": hardware()}

@@ -12,10 +12,16 @@ version whose task hashes differ.
 Version history:
 * ``v0``: 14 tasks: flat ground at 4 sizes, bumps of heights 1-4 and walls of heights 5 and 10
   for a 10x5 robot, rough terrain, a mixed course, 5 stacked layers flat and over bumps.
+  3 seeds a task: too few to tell a policy's skill from its luck (kept readable and reproducible).
+* ``v1``: 25 tasks: every task of v0, plus robots of 800 and 1000 modules (flat 40x20 and 50x20,
+  bumps of height 10 for 40x20), stairs of rise 1 and 2, pits of depth 1 to h-1, and two more
+  layered tasks (3 layers of 6x3, 5 layers of 10x5 over pits). 10 seeds a task, the same for
+  every task so that each weighs the same in the interquartile mean (``scoring``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -202,8 +208,74 @@ def _suite_v0() -> Suite:
     return Suite("v0", tuple(tasks))
 
 
+#: seeds of every v1 task: one number for all, so a policy's runs form a (seeds, tasks) matrix and
+#: every task weighs the same in the interquartile mean (``scoring``)
+SEEDS_V1 = 10
+
+
+def _suite_v1() -> Suite:
+    """v0's tasks with 10+ seeds, plus bigger robots, stairs, pits up to h-1 and more layers."""
+
+    def seeds_for(task: Task) -> tuple[int, ...]:
+        return tuple(range(SEEDS_V1))
+
+    v0 = [dataclasses.replace(t, seeds=seeds_for(t)) for t in _suite_v0().tasks]
+    new = [
+        make_task("flat-40x20", ENV_LOCOMOTION, "40x20", "flat", 1000, None, "800 modules"),
+        make_task("flat-50x20", ENV_LOCOMOTION, "50x20", "flat", 1000, None, "1000 modules"),
+        make_task(
+            "bumps-40x20-h10",
+            ENV_OBSTACLES,
+            "40x20",
+            "bumps:x=42,h=10,w=2,gap=8,n=1",
+            3500,
+            44,
+            "a bump of height 10 for an 800-module robot (height 20)",
+        ),
+    ]
+    for h, n in ((1, 4), (2, 2)):  # up to h-1 = 4 in all, the 8-rule set's reach
+        new.append(
+            make_task(
+                f"stairs-h{h}",
+                ENV_OBSTACLES,
+                "10x5",
+                f"stairs:x=12,h={h},w=3,n={n}",
+                2000,
+                12 + 3 * n,
+                f"{n} stairs of rise {h}, 3 deep; the robot ends on the top landing",
+            )
+        )
+    for d in range(1, 5):  # depth 1 .. h-1 for a 10x5 robot
+        new.append(
+            make_task(
+                f"pits-d{d}",
+                ENV_OBSTACLES,
+                "10x5",
+                f"pits:x=12,d={d},w=2,gap=8,n=2",
+                2000,
+                24,
+                f"two pits of depth {d}, 2 wide (robot height 5)",
+            )
+        )
+    new += [
+        make_task("layers-6x3x3", ENV_LAYERS, "6x3x3", "flat", 1000, None, "3 stacked layers of 6x3"),
+        make_task(
+            "layers-10x5x5-pits",
+            ENV_LAYERS,
+            "10x5x5",
+            "pits:x=12,d=2,w=2,gap=8,n=2",
+            2000,
+            24,
+            "5 stacked layers over pits of depth 2",
+        ),
+    ]
+    return Suite("v1", tuple(v0 + [dataclasses.replace(t, seeds=seeds_for(t)) for t in new]))
+
+
 #: suite version -> Suite. Never edit a released suite: add the next version.
-SUITES: dict[str, Suite] = {"v0": _suite_v0()}
+SUITES: dict[str, Suite] = {"v0": _suite_v0(), "v1": _suite_v1()}
+#: the suite ``ca-env bench`` and ``make run`` use unless told otherwise
+DEFAULT_SUITE = "v1"
 
 
 def get_suite(version: str) -> Suite:
