@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 EXTRAS ?= test,plots,rl,ray
 STAMP := $(VENV)/.installed-$(EXTRAS)
 
-.PHONY: run test lint bench clean
+.PHONY: run leaderboard test lint bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -13,11 +13,37 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[$(EXTRAS)]"
 	touch $@
 
-# The main job: evaluate the reference policies afresh on suite v0 (--rerun replaces their rows;
-# rows of other policies in the database, e.g. learned checkpoints, are kept and ranked too).
-run: $(STAMP)  ## benchmark the reference policies, write the leaderboard and pictures
-	$(BIN)/ca-env bench run --suite v0 --rerun
-	$(BIN)/ca-env bench show --suite v0
+# Policies of the board. FAST run on the compiled simulator (the learned spaced controller
+# through its exported rule file) plus "stay": `make run` evaluates them afresh. SLOW go through
+# the exact Python executor (10-100 s a cell): their rows come from the committed database when
+# their policy is unchanged (digest), else they are evaluated; the switcher and the sampled
+# checkpoint run on a budget (seeds/tasks below), which the board states.
+FAST := --policy five --policy eight --policy twentytwo --policy stay \
+	--policy baselines/learned/mppo-spaced-shield-r1.rules
+SLOW := "--policy random" \
+	"--policy switch --seeds 0 1 2 3 4" \
+	"--policy baselines/learned/mppo-sync-shield-r1.zip --tasks flat-3x2 flat-10x5" \
+	"--policy baselines/learned/mppo-spaced-shield-r1.zip --tasks flat-3x2 flat-10x5 --seeds 0 1"
+RUN_DB := out/leaderboard/results.sqlite
+BENCH = OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/ca-env bench
+
+# The main job: the reference policies on the default suite (v1) into out/leaderboard/ (ignored:
+# the checkout stays clean), with the leaderboard, plots and GIFs (GIFs whose policies, task and
+# seed are unchanged are copied from the committed leaderboard/).
+run: $(STAMP)  ## benchmark the reference policies, write out/leaderboard/ (table, HTML, plots, GIFs)
+	mkdir -p out/leaderboard
+	test -f $(RUN_DB) || cp leaderboard/results.sqlite $(RUN_DB)
+	$(BENCH) run --db $(RUN_DB) --rerun --no-report $(FAST)
+	for p in $(SLOW); do $(BENCH) run --db $(RUN_DB) --no-report $$p || exit 1; done
+	$(BENCH) report --db $(RUN_DB) --out out/leaderboard
+	$(BENCH) show --db $(RUN_DB)
+
+# Refresh the committed leaderboard/ (and the README figures drawn from it): the explicit step.
+leaderboard: $(STAMP)  ## evaluate what is missing into leaderboard/, rewrite it and the README figures
+	$(BENCH) run --db leaderboard/results.sqlite --no-report $(FAST)
+	for p in $(SLOW); do $(BENCH) run --db leaderboard/results.sqlite --no-report $$p || exit 1; done
+	$(BENCH) report --db leaderboard/results.sqlite --out leaderboard --docs README.md baselines/README.md
+	$(BENCH) show --db leaderboard/results.sqlite
 
 # Two pytest workers on two cores: each runs numba single-threaded, and OpenMP threads sleep
 # rather than spin while they wait (spinning teams on shared cores lose most of their time).

@@ -347,9 +347,12 @@ def test_committed_leaderboard_is_small_and_of_the_current_suite() -> None:
     if not (board_dir / "results.sqlite").exists():
         pytest.skip("no committed leaderboard/results.sqlite")
     size = sum(p.stat().st_size for p in board_dir.rglob("*") if p.is_file())
-    assert size < 5 * 2**20, f"leaderboard/ holds {size} bytes"
+    assert size < 8 * 2**20, f"leaderboard/ holds {size} bytes"
+    v1 = get_suite("v1")
     with ResultStore(board_dir / "results.sqlite", readonly=True) as store:
         store.check_suite(V0.version, V0.hash)  # no stale v0 rows from an edited task
-        rows = store.rows("v0")
+        store.check_suite(v1.version, v1.hash)
+        assert len(store.rows("v0")) > 0  # v0 stays readable beside v1
+        rows = store.rows("v1")
     board = json.loads((board_dir / "leaderboard.json").read_text())
-    assert board["suite_hash"] == V0.hash and board["rows"] == len(rows)
+    assert board["suite_hash"] == v1.hash and board["rows"] == len(rows)

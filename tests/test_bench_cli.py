@@ -58,6 +58,8 @@ def _run_args(db: Path, workers: int = 1) -> list[str]:
     args = [
         "bench",
         "run",
+        "--suite",
+        "v0",
         "--db",
         str(db),
         "--tasks",
@@ -130,7 +132,7 @@ def test_killed_run_resumes_without_duplicates_or_gaps(
     assert main(_run_args(killed)) == 0  # nothing left to do
     assert f"0 cells evaluated, {total} already stored" in capsys.readouterr().err
 
-    assert main(["bench", "show", "--db", str(fresh), "--json"]) == 0
+    assert main(["bench", "show", "--suite", "v0", "--db", str(fresh), "--json"]) == 0
     board = json.loads(capsys.readouterr().out)
     assert board["suite"] == "v0" and board["rows"] == total
     assert [r["policy"] for r in board["ranking"]] == ["five", "stay"]
@@ -153,6 +155,8 @@ def test_leaderboard_page_in_headless_chromium(tmp_path: Path, capsys: pytest.Ca
     args = [
         "bench",
         "run",
+        "--suite",
+        "v0",
         "--db",
         str(db),
         "--out",
@@ -167,10 +171,16 @@ def test_leaderboard_page_in_headless_chromium(tmp_path: Path, capsys: pytest.Ca
         args += ["--policy", p]
     assert main(args) == 0
     capsys.readouterr()
-    for name in ("LEADERBOARD.md", "index.html", "velocity.png", "connectivity.png", "leaderboard.json"):
+    from ca_env.bench.report import PLOTS
+
+    for name in ("LEADERBOARD.md", "index.html", "leaderboard.json", *PLOTS):
         assert (out / name).is_file(), name
     gifs = sorted(p.name for p in (out / "gifs").iterdir())
-    assert gifs == sorted(f"{t}.gif" for t in TASKS)
+    assert gifs == sorted([*(f"{t}.gif" for t in TASKS), "index.json"])
+    from PIL import Image
+
+    with Image.open(out / "gifs" / "flat-3x2.gif") as gif:
+        assert gif.n_frames > 5 and gif.size[0] >= 8 * 3 * 3  # three panels of >= 8 px cells
     md = (out / "LEADERBOARD.md").read_text()
     assert "| 1 | eight |" not in md  # incomplete policies are ranked in parentheses
     assert "| (1) | eight |" in md and "10 * min(splits, 10)" in md
@@ -188,4 +198,6 @@ def test_leaderboard_page_in_headless_chromium(tmp_path: Path, capsys: pytest.Ca
     rows = re.findall(r'<tr data-policy="([^"]+)"', dom)
     assert rows == ["eight", "five", "stay"]  # sorted by score, descending
     header = re.search(r"<thead>(.*?)</thead>", dom, re.S).group(1)
-    assert all(t in header for t in TASKS)
+    assert all(t in header for t in TASKS) and "95% CI" in header
+    assert re.search(r'<td data-value="[-0-9.e]+" class="ci">\[[-0-9.]+, [-0-9.]+\]</td>', dom)
+    assert all(f'src="{p}"' in dom for p in PLOTS) and 'src="gifs/flat-3x2.gif"' in dom

@@ -139,7 +139,7 @@ def test_failures_table_joins_an_older_file_without_a_schema_bump(tmp_path: Path
 
 def test_cli_backend_flags(local_ray, tmp_path: Path, capsys) -> None:
     db = tmp_path / "cli.sqlite"
-    args = ["bench", "run", "--tasks", "flat-3x2", "--policy", "eight", "--db", str(db)]
+    args = ["bench", "run", "--suite", "v0", "--tasks", "flat-3x2", "--policy", "eight", "--db", str(db)]
     assert main([*args, "--backend", "ray", "--no-report", "--no-progress"]) == 0
     assert "ray local" in capsys.readouterr().err
     with ResultStore(db, readonly=True) as store:

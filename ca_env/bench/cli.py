@@ -99,6 +99,14 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     )
     report.add_argument("--out", default=DEFAULT_OUT, help=f"leaderboard directory (default {DEFAULT_OUT})")
     report.add_argument("--no-gifs", action="store_true")
+    report.add_argument(
+        "--docs",
+        nargs="+",
+        type=Path,
+        metavar="MD",
+        default=[],
+        help="also rewrite the generated leaderboard blocks of these Markdown files (README.md ...)",
+    )
     report.set_defaults(handler=cmd_report)
 
 
@@ -125,6 +133,14 @@ def _read_db(db: str | None) -> str:
     if db is not None:
         return db
     return DEFAULT_DB if Path(DEFAULT_DB).exists() else COMMITTED_DB
+
+
+def _report_inputs() -> dict[str, Path]:
+    """What a report reads besides the rows: the committed GIFs (reused when their policies, task
+    and seed are unchanged) and the learning-curve CSVs beside the shipped checkpoints."""
+    from ca_env.bench.identity import REPO_ROOT
+
+    return {"gif_cache": REPO_ROOT / COMMITTED_OUT, "curves_dir": REPO_ROOT / "baselines" / "learned"}
 
 
 def _command_line(args: argparse.Namespace) -> str:
@@ -196,7 +212,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         store.close()
     if not args.no_report:
-        files = write_report(board, args.out, _command_line(args), gifs=not args.no_gifs)
+        files = write_report(board, args.out, _command_line(args), gifs=not args.no_gifs, **_report_inputs())
         print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
     print(format_table(board))
     return 0
@@ -252,7 +268,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     with _open(_read_db(args.db), readonly=True) as store:
         board = build_board(suite, store.rows(suite.version))
     files = write_report(
-        board, Path(args.out), f"ca-env bench run --suite {suite.version}", gifs=not args.no_gifs
+        board,
+        Path(args.out),
+        f"ca-env bench run --suite {suite.version}",
+        gifs=not args.no_gifs,
+        **_report_inputs(),
     )
     print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
+    if args.docs:
+        from ca_env.bench.report import update_docs
+
+        changed = update_docs(board.as_json(), args.docs)
+        print(f"updated {len(changed)} of {len(args.docs)} documents", file=sys.stderr)
     return 0

@@ -133,3 +133,108 @@ def score_metrics(m: CellMetrics, v_ref: float, obstacle: bool) -> float:
     return cell_score(
         m.velocity, v_ref, m.rounds, m.connected_share, m.largest_final, m.splits, obstacle, m.pass_round
     )
+
+
+# ---------------------------------------------------------------- statistics over runs
+# After Agarwal et al., "Deep RL at the edge of the statistical precipice" (NeurIPS 2021) and
+# their rliable package: the same definitions (scipy's trim_mean at 25 %, a stratified bootstrap
+# over runs within each task, percentile intervals, the Mann-Whitney probability of improvement
+# averaged over tasks), in numpy so that ``bench show`` needs no pandas/scipy/arch; the test
+# ``test_intervals_agree_with_rliable`` compares them with rliable where it is installed.
+
+#: a cell's normalised score is its score / NORMALISER: 1.0 = the caterpillar's speed, whole
+NORMALISER = 100.0
+IQM_TRIM = 0.25
+CI_LEVEL = 0.95
+BOOTSTRAP_REPS = 2000
+BOOTSTRAP_SEED = 0  # fixed: the same rows give the same intervals on every machine
+
+
+def trim_mean(values: np.ndarray, axis: int = -1) -> np.ndarray:
+    """scipy.stats.trim_mean(values, 0.25): drop int(0.25 n) values at each end, mean the rest."""
+    a = np.sort(np.asarray(values, dtype=np.float64), axis=axis)
+    n = a.shape[axis]
+    cut = int(IQM_TRIM * n)
+    return np.take(a, np.arange(cut, n - cut), axis=axis).mean(axis=axis)
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean of every value (all runs of all tasks pooled, as rliable's aggregate_iqm)."""
+    return float(trim_mean(np.ravel(values)))
+
+
+def bootstrap_replicates(
+    runs_per_task: list[np.ndarray], statistic: str, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED
+) -> np.ndarray:
+    """(reps,) statistic over stratified resamples: each task's runs redrawn with replacement from
+    that task's runs only (tasks are fixed, runs are the random part). ``statistic``: iqm | mean."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for runs in runs_per_task:
+        runs = np.asarray(runs, dtype=np.float64)
+        parts.append(runs[rng.integers(0, len(runs), size=(reps, len(runs)))])
+    sample = np.concatenate(parts, axis=1)  # (reps, all runs)
+    if statistic == "iqm":
+        return trim_mean(sample, axis=1)
+    if statistic == "mean":
+        return sample.mean(axis=1)
+    raise ValueError(f"statistic must be iqm or mean, got {statistic!r}")
+
+
+def percentile_interval(replicates: np.ndarray, level: float = CI_LEVEL) -> tuple[float, float]:
+    alpha = 100 * (1 - level) / 2
+    lo, hi = np.percentile(replicates, [alpha, 100 - alpha])
+    return float(lo), float(hi)
+
+
+def interval_estimate(
+    runs_per_task: list[np.ndarray],
+    statistic: str = "iqm",
+    reps: int = BOOTSTRAP_REPS,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, tuple[float, float]]:
+    """Point estimate and 95 % stratified-bootstrap percentile interval of ``statistic``."""
+    pooled = np.concatenate([np.asarray(r, dtype=np.float64) for r in runs_per_task])
+    point = iqm(pooled) if statistic == "iqm" else float(pooled.mean())
+    return point, percentile_interval(bootstrap_replicates(runs_per_task, statistic, reps, seed))
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> float:
+    """P(X > Y) averaged over tasks, ties counting one half: (runs, tasks) matrices of one suite."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    gt = (x[:, None, :] > y[None, :, :]).mean(axis=(0, 1))
+    eq = (x[:, None, :] == y[None, :, :]).mean(axis=(0, 1))
+    return float(np.mean(gt + 0.5 * eq))
+
+
+def probability_of_improvement_interval(
+    x: np.ndarray, y: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED
+) -> tuple[float, tuple[float, float]]:
+    """``probability_of_improvement`` with a 95 % interval: runs of X and of Y redrawn
+    independently within each task (rliable's StratifiedIndependentBootstrap)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    nx, ny = x.shape[0], y.shape[0]
+    cols = np.arange(x.shape[1])
+    out = np.empty(reps)
+    for k in range(reps):
+        xs = x[rng.integers(0, nx, size=(nx, x.shape[1])), cols]
+        ys = y[rng.integers(0, ny, size=(ny, y.shape[1])), cols]
+        out[k] = probability_of_improvement(xs, ys)
+    return probability_of_improvement(x, y), percentile_interval(out)
+
+
+def performance_profile(
+    runs_per_task: list[np.ndarray], taus: np.ndarray, reps: int = BOOTSTRAP_REPS, seed: int = BOOTSTRAP_SEED
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Share of runs scoring above each tau (rliable's score distribution), with 95 % bands."""
+    pooled = np.concatenate([np.asarray(r, dtype=np.float64) for r in runs_per_task])
+    taus = np.asarray(taus, dtype=np.float64)
+    profile = (pooled[:, None] > taus[None, :]).mean(axis=0)
+    rng = np.random.default_rng(seed)
+    parts = [np.asarray(r)[rng.integers(0, len(r), size=(reps, len(r)))] for r in runs_per_task]
+    sample = np.concatenate(parts, axis=1)  # (reps, runs)
+    boot = (sample[:, :, None] > taus[None, None, :]).mean(axis=1)  # (reps, taus)
+    alpha = 100 * (1 - CI_LEVEL) / 2
+    lo, hi = np.percentile(boot, [alpha, 100 - alpha], axis=0)
+    return profile, lo, hi
