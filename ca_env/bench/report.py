@@ -649,8 +649,8 @@ def best_policies(board: Board) -> dict[str, str]:
 
 
 def _short(name: str) -> str:
-    """A legend name: at most 16 characters."""
-    return name if len(name) <= 16 else name[:15] + "~"
+    """A legend name: at most 24 characters (the shipped names fit; paths never reach here)."""
+    return name if len(name) <= 24 else name[:23] + "~"
 
 
 def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list[Path]:
@@ -725,6 +725,8 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
         ax.plot(h, v, "o", color=colors[p.policy], label=_short(p.policy), alpha=0.8)
     ax.set_xscale("log")
     ax.set_yscale("log")
+    ax.set_xticks(hs, [str(h) for h in hs])
+    ax.minorticks_off()
     ax.set_xlabel("robot height h (flat ground; 40x20 and 50x20 share h = 20)")
     ax.set_ylabel("mean velocity (cells / round)")
     ax.set_title("Velocity against robot size (runs that never split)")
@@ -784,8 +786,11 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
     fig, ax = plt.subplots(figsize=(7, 3.6), dpi=90)
     found = sorted(curves_dir.glob("*.curve.csv")) if curves_dir is not None and curves_dir.is_dir() else []
     for path in found:
-        data = np.genfromtxt(path, delimiter=",", names=True)
-        ax.plot(data["agent_steps"], data["velocity"], label=_short(path.name.removesuffix(".curve.csv")))
+        lines = [x for x in path.read_text(encoding="utf-8").splitlines() if x and not x.startswith("#")]
+        header = lines[0].split(",")
+        data = np.array([[float(v) for v in x.split(",")] for x in lines[1:]])
+        steps, vel = data[:, header.index("agent_steps")], data[:, header.index("velocity")]
+        ax.plot(steps, vel, label=_short(path.name.removesuffix(".curve.csv")))
     if found:
         ax.set_xlabel("agent steps")
         ax.set_ylabel("training episode velocity (env semantics)")
