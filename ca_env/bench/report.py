@@ -959,7 +959,16 @@ def write_report(
 # ---------------------------------------------------------------- figures in the READMEs
 #: the README blocks generated from leaderboard.json: name -> what they show
 DOC_BLOCKS = ("ranking", "learned")
-_LEARNED_TASKS = ("flat-3x2", "flat-6x3", "flat-10x5", "flat-20x10", "flat-50x20", "bumps-h2")
+_LEARNED_TASKS = (
+    "flat-3x2",
+    "flat-6x3",
+    "flat-10x5",
+    "flat-20x10",
+    "flat-40x20",
+    "flat-50x20",
+    "bumps-h2",
+    "layers-6x3x3",
+)
 
 
 def _block_marks(name: str) -> tuple[str, str]:
