@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import sys
 import time
@@ -100,6 +101,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     report.add_argument("--out", default=DEFAULT_OUT, help=f"leaderboard directory (default {DEFAULT_OUT})")
     report.add_argument("--no-gifs", action="store_true")
     report.add_argument(
+        "--workers", type=int, default=None, help="processes for the GIFs (default: CPU count)"
+    )
+    report.add_argument(
         "--docs",
         nargs="+",
         type=Path,
@@ -155,8 +159,6 @@ def _command_line(args: argparse.Namespace) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    import os
-
     from ca_env.bench.protocol import available_reference_policies
     from ca_env.bench.ray_backend import RayUnavailableError
     from ca_env.bench.report import build_board, format_table, write_report
@@ -212,7 +214,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         store.close()
     if not args.no_report:
-        files = write_report(board, args.out, _command_line(args), gifs=not args.no_gifs, **_report_inputs())
+        files = write_report(
+            board, args.out, _command_line(args), gifs=not args.no_gifs, workers=workers, **_report_inputs()
+        )
         print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
     print(format_table(board))
     return 0
@@ -272,6 +276,7 @@ def cmd_report(args: argparse.Namespace) -> int:
         Path(args.out),
         f"ca-env bench run --suite {suite.version}",
         gifs=not args.no_gifs,
+        workers=args.workers or os.cpu_count() or 1,
         **_report_inputs(),
     )
     print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)

@@ -873,12 +873,38 @@ def _compose(
     return frames
 
 
+def _render_gif(
+    version: str,
+    name: str,
+    specs: list[str],
+    names: list[str],
+    seed: int,
+    frames: int,
+    cell_px: int,
+    path: str,
+) -> None:
+    """Play one task with each policy (its compiled runner when it has one) and write the GIF."""
+    from ca_env.bench.protocol import evaluate, resolve_policy
+    from ca_env.bench.suite import get_suite
+    from ca_env.core.render import save_gif
+
+    task = get_suite(version).task(name)
+    every = max(1, task.rounds // frames)
+    panels = []
+    for spec in specs:
+        result = evaluate(resolve_policy(spec), task, seed, snapshot_every=every)
+        panels.append(_panel_frames(result, cell_px, pad=3))
+    rounds = [0] + [min(task.rounds, every * (i + 1)) for i in range(max(len(f) for f in panels) - 1)]
+    save_gif(_compose(task, names, panels, rounds, cell_px), path, fps=6)
+
+
 def write_gifs(
     board: Board,
     out: Path,
     frames: int = 24,
     cell_px: int = 8,
     cache: Path | None = None,
+    workers: int = 1,
 ) -> dict[str, str]:
     """One side-by-side GIF per task of its top three policies on the task's first seed.
 
@@ -887,9 +913,6 @@ def write_gifs(
     the committed leaderboard) is reused, not rendered again.
     """
     import shutil
-
-    from ca_env.bench.protocol import evaluate, resolve_policy
-    from ca_env.core.render import save_gif
 
     gif_dir = out / GIF_DIR
     gif_dir.mkdir(parents=True, exist_ok=True)
@@ -900,6 +923,7 @@ def write_gifs(
         cached = json.loads((cache / GIF_DIR / "index.json").read_text())
     by_name = {p.policy: p for p in board.policies}
     written: dict[str, str] = {}
+    jobs: list[tuple] = []
     for name, policy_names in top_policies(board).items():
         task = board.suite.task(name)
         seed = task.seeds[0]
@@ -915,17 +939,21 @@ def write_gifs(
             index[name] = key
             written[name] = rel
             continue
-        every = max(1, task.rounds // frames)
-        panels = []
-        for n in policy_names:
-            p = by_name[n]
-            spec = p.runners.get("rules") or next(iter(p.runners.values()))
-            result = evaluate(resolve_policy(spec), task, seed, snapshot_every=every)
-            panels.append(_panel_frames(result, cell_px, pad=3))
-        rounds = [0] + [min(task.rounds, every * (i + 1)) for i in range(max(len(f) for f in panels) - 1)]
-        save_gif(_compose(task, policy_names, panels, rounds, cell_px), out / rel, fps=6)
+        specs = [
+            by_name[n].runners.get("rules") or next(iter(by_name[n].runners.values())) for n in policy_names
+        ]
+        jobs.append((board.suite.version, name, specs, policy_names, seed, frames, cell_px, str(out / rel)))
         index[name] = key
         written[name] = rel
+    if workers > 1 and len(jobs) > 1:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            list(pool.map(_render_gif, *zip(*jobs, strict=True)))
+    else:
+        for job in jobs:
+            _render_gif(*job)
     index_path.write_text(json.dumps(index, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     return written
 
@@ -938,12 +966,15 @@ def write_report(
     plots: bool = True,
     gif_cache: str | Path | None = None,
     curves_dir: str | Path | None = None,
+    workers: int = 1,
 ) -> list[Path]:
     """Write every leaderboard output under ``out``; returns the files written."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
-    gif_paths = write_gifs(board, out, cache=Path(gif_cache) if gif_cache else None) if gifs else {}
+    gif_paths = (
+        write_gifs(board, out, cache=Path(gif_cache) if gif_cache else None, workers=workers) if gifs else {}
+    )
     files += [out / p for p in gif_paths.values()]
     if plots:
         files += write_plots(board, out, Path(curves_dir) if curves_dir else None)
