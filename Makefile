@@ -15,13 +15,13 @@ $(STAMP): pyproject.toml constraints.txt
 
 # Policies of the board. FAST run on the compiled simulator (the learned spaced controller
 # through its exported rule file) plus "stay": `make run` evaluates them afresh. SLOW go through
-# the exact Python executor (10-100 s a cell): their rows come from the committed database when
+# the exact Python executor (seconds to minutes a cell): their rows come from the committed database when
 # their policy is unchanged (digest), else they are evaluated; the switcher and the sampled
 # checkpoint run on a budget (seeds/tasks below), which the board states.
 FAST := --policy five --policy eight --policy twentytwo --policy stay \
 	--policy baselines/learned/mppo-spaced-shield-r1.rules
 SLOW := "--policy random" \
-	"--policy switch --seeds 0 1 2 3 4" \
+	"--policy switch --seeds 0 1 2" \
 	"--policy baselines/learned/mppo-sync-shield-r1.zip --tasks flat-3x2 flat-10x5" \
 	"--policy baselines/learned/mppo-spaced-shield-r1.zip --tasks flat-3x2 flat-10x5 --seeds 0 1"
 RUN_DB := out/leaderboard/results.sqlite

@@ -90,6 +90,7 @@ class PolicyResult:
     runners_compared: int = 0  # cells both runners ran
     runners_disagree: list[str] = field(default_factory=list)  # "task/seed" where they differ
     p_improve_next: tuple[float, float, float] | None = None  # P(this > next ranked), ci
+    cell_wall_s: float = float("nan")  # median wall time of a cell (as stored; machine-dependent)
 
 
 @dataclass
@@ -249,6 +250,7 @@ def build_board(suite: Suite, rows: list[dict[str, Any]]) -> Board:
         p.ci95 = (scoring.NORMALISER * lo, scoring.NORMALISER * hi)
         p.mean = _mean([tr.mean for tr in p.tasks.values()])
         p.runs = sum(len(r) for r in runs_per_task)
+        p.cell_wall_s = float(np.median([r["wall_s"] for r in cells.values()]))
         p.complete = all(t.name in p.tasks and p.tasks[t.name].seeds == len(t.seeds) for t in suite.tasks)
         results.append(p)
     ranked = sorted(results, key=lambda p: (not p.complete, -p.score, p.policy))
@@ -500,11 +502,11 @@ def _budget_md(board: Board) -> list[str]:
         lines.append(
             f"- **{p.policy}** ran on a budget: {len(tasks)} of {len(board.suite.tasks)} tasks "
             f"({', '.join(t.name for t in tasks)}), seeds {', '.join(map(str, seeds))} "
-            f"({p.runs} runs; evaluator {'/'.join(p.evaluators)})."
+            f"({p.runs} runs; evaluator {'/'.join(p.evaluators)}, median {p.cell_wall_s:.0f} s a cell here)."
         )
     if lines:
         lines = [
-            "Budgets (policies that run through the exact Python executor take 10-100 s a cell):",
+            "Budgets (policies that need the exact Python executor are slow to evaluate):",
             "",
             *lines,
             "",
