@@ -23,8 +23,13 @@ split costs 110 points, more than any run can gain on a flat task, so a policy t
 the robot ranks below one that stays whole and goes nowhere (``stay`` scores 0). Deadlocks cost
 nothing by themselves: a deadlocked robot just stops gaining progress.
 
-A policy's score on a task is the mean over the task's seeds; its ranking score is the mean
-over the suite's tasks (each task weighs the same).
+A policy's score on a task is the mean over the task's seeds (with a bootstrap interval). Its
+ranking score is 100 x the interquartile mean of its normalised run scores (cell score / 100)
+over every seed of every task, with a 95 % stratified bootstrap interval (the statistics at
+the end of this module): the IQM is robust to a few outlying runs yet uses half of them, and
+every task weighs the same because every task of a suite has the same number of seeds. (Until
+leaderboard v1 the ranking score was the mean of the task means; the board still shows it as
+``mean``.)
 """
 
 from __future__ import annotations
