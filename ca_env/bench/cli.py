@@ -274,7 +274,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     files = write_report(
         board,
         Path(args.out),
-        f"ca-env bench run --suite {suite.version}",
+        f"make leaderboard` (the policies and budgets of the Makefile's FAST and SLOW lists: `ca-env bench run "
+        f"--suite {suite.version} --policy ...",
         gifs=not args.no_gifs,
         workers=args.workers or os.cpu_count() or 1,
         **_report_inputs(),

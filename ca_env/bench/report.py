@@ -28,6 +28,8 @@ PLOT_PROFILES = "profiles.png"
 PLOT_CURVES = "learning_curves.png"
 PLOTS = (PLOT_IQM, PLOT_PROFILES, PLOT_VELOCITY, PLOT_PASS, PLOT_SEEDS, PLOT_CURVES)
 GIF_DIR = "gifs"
+#: bump when the GIFs' drawing changes, so cached GIFs are drawn again
+GIF_STYLE = 2
 #: per-cell metrics two runners of one policy must agree on (the store's metric columns)
 AGREEMENT_COLUMNS = (
     "velocity",
@@ -800,7 +802,7 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
     else:
         ax.text(0.5, 0.5, "no learning-curve CSV committed beside the checkpoints", ha="center", va="center")
         ax.axis("off")
-    ax.set_title("Learning curves of the shipped checkpoints")
+    ax.set_title("Learning curves (the shipping scripts rerun; each CSV's first line says how)")
     save(fig, PLOT_CURVES)
     return files
 
@@ -863,7 +865,8 @@ def _compose(
         for name, frames_p, w in zip(names, panels, widths, strict=True):
             img = frames_p[min(k, len(frames_p) - 1)]
             canvas.paste(Image.fromarray(img), (x, head + height - img.shape[0]))
-            draw.text((x, 16), _short(name), fill=(0, 0, 0))
+            fit = max(4, w // 6)  # the default bitmap font is about 6 px a character
+            draw.text((x, 16), name if len(name) <= fit else name[: fit - 1] + "~", fill=(0, 0, 0))
             x += w + gap
         lx = gap
         for label, color in _legend_items():
@@ -929,7 +932,7 @@ def write_gifs(
     for name, policy_names in top_policies(board).items():
         task = board.suite.task(name)
         seed = task.seeds[0]
-        key = f"{board.suite.hash}|{name}|{seed}|{frames}|{cell_px}|" + ",".join(
+        key = f"{GIF_STYLE}|{board.suite.hash}|{name}|{seed}|{frames}|{cell_px}|" + ",".join(
             by_name[n].key for n in policy_names
         )
         rel = f"{GIF_DIR}/{name}.gif"
