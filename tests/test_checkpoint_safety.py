@@ -211,14 +211,25 @@ def test_report_reruns_only_policies_whose_files_match_their_rows(tmp_path: Path
     ]
     swapped.write_bytes(SHIPPED.read_bytes() + b"changed after the run")
     assert report.trusted_policies(rows) == {"five", str(kept)}
-    best = {"flat": str(swapped), "bumps": "eight"}
-    monkeypatch.setattr(report, "best_policies", lambda board: best)
+    from types import SimpleNamespace
 
-    def refuse(spec: str):
-        raise AssertionError(f"loaded untrusted {spec}")
+    from ca_env.bench.suite import get_suite
+
+    def entry(name: str, spec: str) -> SimpleNamespace:  # a board's policy entry, one runner
+        return SimpleNamespace(policy=name, key=name, runners={"rules": spec})
+
+    board = SimpleNamespace(
+        policies=[entry("swapped", str(swapped)), entry("eight", "eight")], suite=get_suite("v0")
+    )
+    top = {"flat-3x2": ["swapped"], "bumps-h1": ["eight"]}
+    monkeypatch.setattr(report, "top_policies", lambda board: top)
+
+    def refuse(*args: object):
+        raise AssertionError(f"loaded an untrusted policy {args}")
 
     monkeypatch.setattr(protocol, "resolve_policy", refuse)
-    assert report.write_gifs(None, tmp_path, trusted=report.trusted_policies(rows)) == {}  # type: ignore[arg-type]
+    monkeypatch.setattr(report, "_render_gif", refuse)
+    assert report.write_gifs(board, tmp_path, trusted=report.trusted_policies(rows)) == {}  # type: ignore[arg-type]
 
 
 if __name__ == "__main__":  # pragma: no cover
