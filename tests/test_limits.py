@@ -237,13 +237,18 @@ def _cli() -> list[str]:
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
 def test_cli_ctrl_c_reports_the_partial_run_and_exits_130() -> None:
     Simulator(load_rules("five"), shape="10x5").run(1)  # numba's on-disk cache is warm for the child
+    # how long a child takes to start here (imports, cache loads): the signal must come after that,
+    # and a loaded machine (other test workers) can take several seconds
+    began = time.perf_counter()
+    subprocess.run([*_cli(), "simulate", "--rounds", "1", "--json"], capture_output=True, check=True)
+    startup = time.perf_counter() - began
     proc = subprocess.Popen(
         [*_cli(), "simulate", "--rounds", "1000000000000", "--json"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(6)
+    time.sleep(max(6.0, 2 * startup + 2))
     sent = time.perf_counter()
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=30)
