@@ -228,6 +228,7 @@ def _print_summary(sim, args: argparse.Namespace, interrupted: bool) -> None:
             "scheduler": args.scheduler,
             "seed": args.seed,
             **summary.as_dict(),
+            "final_extent": list(sim.extent()),
         }
         if interrupted:
             out["interrupted"] = True
@@ -258,6 +259,12 @@ def _add_verify_parser(sub: argparse._SubParsersAction) -> None:
     add_parser(sub)
 
 
+def _add_search_parser(sub: argparse._SubParsersAction) -> None:
+    from ca_env.search import add_parser
+
+    add_parser(sub)
+
+
 def _add_bench_parser(sub: argparse._SubParsersAction) -> None:
     from ca_env.bench.cli import add_bench_parser
 
@@ -269,6 +276,7 @@ SUBCOMMANDS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
     "simulate": add_simulate_parser,
     "verify": _add_verify_parser,
     "bench": _add_bench_parser,
+    "search": _add_search_parser,
 }
 
 

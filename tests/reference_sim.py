@@ -219,7 +219,20 @@ class ReferenceSim:
         self._act(module, rule.move, rule.set_state)
         self.rule_counts[k] += 1
         self.log.append((rnd, step, module, k))
+        if self.scheduler == "async" and rule.move != 0:
+            self._check_connectivity(rnd)  # async: a split is seen after the move that makes it
         return True
+
+    def _check_connectivity(self, rnd: int) -> list[int]:
+        sizes = self.world.components()
+        if len(sizes) != 1:
+            if self.components == 1:
+                self.splits += 1
+            if self.split_round is None:
+                self.split_round = rnd
+        self.components = len(sizes)
+        self.largest = sizes[0]
+        return sizes
 
     # -- rounds ---------------------------------------------------------------------------------
     def run(self, rounds: int) -> None:
@@ -259,16 +272,8 @@ class ReferenceSim:
         self.rounds = rnd
         if deadlocked and self.deadlock_round is None:
             self.deadlock_round = rnd
-        sizes = self.world.components()
-        if len(sizes) == 1:
+        if len(self._check_connectivity(rnd)) == 1:
             self.connected_rounds += 1
-        else:
-            if self.components == 1:
-                self.splits += 1
-            if self.split_round is None:
-                self.split_round = rnd
-        self.components = len(sizes)
-        self.largest = sizes[0]
 
     # -- results ----------------------------------------------------------------------------------
     def positions(self) -> np.ndarray:

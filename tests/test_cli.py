@@ -136,3 +136,12 @@ def test_installed_script_runs() -> None:
         [*cli_command(), "simulate", "--scheduler", "chaos"], capture_output=True, text=True, timeout=120
     )
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and bad.stdout == ""
+
+
+def test_simulate_json_reports_the_final_extent(capsys) -> None:
+    from ca_env.cli import main as cli_main
+
+    assert cli_main(["simulate", "--rules", "five", "--shape", "4x3", "--rounds", "0", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["final_extent"] == [4, 3]
+    assert "disconnected_round" in out and "velocity" in out

@@ -101,3 +101,21 @@ def test_sync_skips_moves_like_reference() -> None:
     """Synchronous rounds skip moves that became illegal; the counts must agree too."""
     sim, refs = run_both("eight", "3x2", "pits:x=12,d=2,w=2", "sync", seed=0, batch=3, chunks=[60, 90])
     assert sum(r.skipped for r in refs) > 0, "no skipped move: the skip path went untested"
+
+
+def test_async_split_healed_within_the_round_is_reported() -> None:
+    """Under async a split is seen after the move that makes it, even when a later move of the
+    same round joins the pieces again (the round still ends in one piece)."""
+    sim = Simulator(load_rules("five"), shape="3x2", terrain="flat", batch=200, scheduler="async", seed=0)
+    sim.run(12)
+    healed = [
+        b
+        for b, s in enumerate(sim.summaries())
+        if s.disconnected_round is not None and s.connected_rounds == s.rounds
+    ]
+    assert healed, "no world split and healed within a round: the test would not test it"
+    b = healed[0]
+    ref = ReferenceSim(sim.rules, "3x2", "flat", "async", seed=0, world_index=b)
+    ref.run(12)
+    assert ref.summary() == sim.summary(b)
+    assert sim.summary(b).splits >= 1

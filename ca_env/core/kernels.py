@@ -386,6 +386,26 @@ def _components_window(cells, wpos, b, stack):
 
 
 @nb.njit(cache=True)
+def check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack):
+    """Async: after a move, settle connectivity at once (splits healed within the round count).
+
+    A flood fill runs only when the move failed the local check (``S_DIRTY``) or the robot is
+    already in pieces; a split is booked in the round of the move, like an end-of-round split.
+    """
+    if stats[b, S_DIRTY] == 0 and stats[b, S_COMPONENTS] == 1:
+        return
+    count, largest = world_components(cells, pos, x0, y0, b, wpos, stack)
+    stats[b, S_DIRTY] = 0
+    if count != 1:
+        if stats[b, S_COMPONENTS] == 1:
+            stats[b, S_SPLITS] += 1
+        if stats[b, S_SPLIT] < 0:
+            stats[b, S_SPLIT] = rnd
+    stats[b, S_COMPONENTS] = count
+    stats[b, S_LARGEST] = largest
+
+
+@nb.njit(cache=True)
 def fill_window(cells, pos, state, x0, y0, b, tmap, tx0, ty0):
     """Redraw world b's window from the terrain map and the module positions."""
     depth = cells.shape[1]
@@ -541,6 +561,7 @@ def run_rule_rounds(
     deltas = np.empty(offsets.shape[0], dtype=np.int64)
     for j in range(offsets.shape[0]):
         deltas[j] = offsets[j, 1] * width + offsets[j, 0]
+    async_conn = check_conn and scheduler == SCHED_ASYNC
     for b in nb.prange(n_worlds):
         if stats[b, S_STATUS] != STATUS_OK:
             continue
@@ -582,6 +603,8 @@ def run_rule_rounds(
                             rule_counts[b, k] += 1
                             matched += 1
                             _log(log, stats, b, rnd, step, i, k)
+                            if async_conn and d != 0:
+                                check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack)
                 else:
                     for step in range(n):
                         i = order[step]
@@ -592,6 +615,8 @@ def run_rule_rounds(
                         if k >= 0:
                             matched += 1
                             _log(log, stats, b, rnd, step, i, k)
+                            if async_conn and moves[k] != 0:
+                                check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack)
                 # under round-robin every module was tried on the current state; async may
                 # have missed the modules that could still act
                 deadlocked = matched == 0 and (

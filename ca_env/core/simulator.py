@@ -168,6 +168,14 @@ class Simulator:
         """(M, 4) rows (round, step, module, rule) recorded for world b."""
         return self.log[b, : min(self.world.stats[b, K.S_LOGGED], self.log.shape[1])]
 
+    def extent(self, b: int = 0) -> tuple[int, int]:
+        """(width, height) of world b's bounding box now (``final_extent`` after a run)."""
+        pos = self.world.pos[b]
+        return (
+            int(pos[:, 0].max() - pos[:, 0].min()) + 1,
+            int(pos[:, 1].max() - pos[:, 1].min()) + 1,
+        )
+
     def summary(self, b: int = 0) -> RunSummary:
         return summarize(self.world, b, self.tables.rule_names, self.rule_counts)
 
