@@ -18,10 +18,11 @@ ALLOWED = {
     "rulelang": {"core"},
     "verify": {"core", "rulelang"},
     "runtime": {"core", "rulelang"},
+    "search": {"core", "rulelang", "verify"},
     "policies": {"core", "rulelang"},
     "envs": {"core", "rulelang", "policies"},
     "bench": {"core", "rulelang", "policies", "envs"},
-    "cli": {"core", "rulelang", "policies", "envs", "bench", "verify", "runtime"},
+    "cli": {"core", "rulelang", "policies", "envs", "bench", "verify", "runtime", "search"},
     "package": {"envs"},  # ca_env/__init__.py: make, make_aec, make_vec, register, registry
 }
 
