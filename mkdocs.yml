@@ -75,3 +75,4 @@ nav:
       - ARCHITECTURE.md
       - verification.md
       - runtime.md
+      - search.md

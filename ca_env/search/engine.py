@@ -26,7 +26,7 @@ from ca_env.core.simulator import Simulator
 from ca_env.core.terrain import parse_terrain
 from ca_env.core.world import parse_shape
 from ca_env.rulelang import RuleSet
-from ca_env.search.genome import Genome, RuleBlock
+from ca_env.search.genome import Genome, RuleBlock, parse_genome
 from ca_env.verify.report import VIOLATED, verify
 
 ALL_MOVES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
@@ -219,10 +219,69 @@ def verify_cases(
             row["trace_rules"] = sorted({s.rule for s in trace.steps if s.rule != "-"})
             row["trace_length"] = len(trace.steps)
             row["trace_start"] = trace.start_positions.tolist()
+            if "deadlock_free" in violated:
+                dead = res.traces["deadlock_free"]
+                row["repair_rules"] = [r.text() for r in repair_rules(rules, dead, case.terrain)]
         out.append(row)
         if violated and stop_early:
             break
     return out
+
+
+def repair_rules(rules: RuleSet, trace, terrain: str, window: tuple[int, int] = (3, 3)) -> list[RuleBlock]:
+    """Rules that would fire in a deadlock trace's last state, one per module and action.
+
+    Each is the module's exact window in that state (``.``, ``O``, the state letter or ``#``),
+    with an action of an existing rule for a module in that state; the loader later decides
+    whether it is legal and exclusive, and ``flip`` edits may generalise it.
+    """
+    ter = parse_terrain(terrain)
+    positions = trace.steps[-1].positions if trace.steps else trace.start_positions
+    states = trace.steps[-1].states if trace.steps else trace.start_states
+    occupied = {(int(x), int(y)): int(st) for (x, y), st in zip(positions, states, strict=True)}
+    letters = rules.state_symbols if rules.num_states > 1 else ("#",)
+    actions_by_state: dict[int, set[str]] = {}
+    for r in rules.rules:
+        at_centre = r.cells.get((0, 0))
+        for st in range(rules.num_states):
+            if at_centre is None or 2 + st in at_centre:
+                actions_by_state.setdefault(st, set()).add(_actions_text(rules, r))
+    cols, rows_n = window
+    rx, ry = cols // 2, rows_n // 2
+    out = []
+    for k, ((x, y), st) in enumerate(sorted(occupied.items())):
+        grid = []
+        for dy in range(ry, -ry - 1, -1):
+            row = []
+            for dx in range(-rx, rx + 1):
+                p = (x + dx, y + dy)
+                if (dx, dy) == (0, 0):
+                    row.append("@")
+                elif p in occupied:
+                    row.append(letters[occupied[p]])
+                elif ter.is_obstacle(*p):
+                    row.append("O")
+                else:
+                    row.append(".")
+            grid.append(tuple(row))
+        for j, actions in enumerate(sorted(actions_by_state.get(st, ()))):
+            out.append(RuleBlock(f"F{k}x{j}", actions, tuple(grid), "from a deadlock counterexample"))
+    return out
+
+
+def _actions_text(rules: RuleSet, rule) -> str:
+    from ca_env.core.geometry import DIRECTION_NAMES
+
+    parts = []
+    if rule.move:
+        parts.append(f"move {DIRECTION_NAMES[rule.move]}")
+    if rules.num_states > 1:
+        centre = rule.cells.get((0, 0))
+        if centre is not None and len(centre) == 1:
+            parts.append(f"when {rules.states[min(centre) - 2]}")
+        if rule.set_state >= 0:
+            parts.append(f"set {rules.states[rule.set_state]}")
+    return ", ".join(parts)
 
 
 def mutate(genome: Genome, space: MutationSpace, rng: random.Random, focus: dict[str, float]) -> Genome:
@@ -294,12 +353,13 @@ def evaluate(
     cases: Sequence[VerifyCase],
     weights: Weights,
     max_states: int,
+    always_verify: bool = False,
 ) -> Evaluation | None:
     rules = genome.compile()
     if rules is None:
         return None
     ev = screen(rules, courses, weights)
-    if ev.clean and cases:
+    if (ev.clean or always_verify) and cases:
         ev.verify = verify_cases(rules, cases, max_states)
         ev.cost += weights.violated * sum(bool(v["violated"]) for v in ev.verify)
     return ev
@@ -346,21 +406,25 @@ def search(
     courses = list(courses)
     cases = list(cases)
     focus: dict[str, float] = {}
+    pool: list[RuleBlock] = list(space.pool)  # grows by the rules repairing deadlocks found
     log: list[dict] = []
     seen: set[str] = set()
     best = base
-    best_ev = evaluate(base, courses, cases, weights, max_states)
+    # the base is verified even when its screen fails: its counterexamples seed the search
+    best_ev = evaluate(base, courses, cases, weights, max_states, always_verify=True)
     if best_ev is None:
         raise ValueError("the base rule set does not load")
+    best_screen = best_ev.cost - weights.violated * _violations(best_ev)
     began = time.perf_counter()
     log.append(_entry(0, "base", best, best_ev, True))
-    _feedback(best_ev, courses, cases, focus, feedback_seeds)
+    _feedback(best_ev, courses, cases, focus, feedback_seeds, pool)
     for step in range(1, budget + 1):
         if seconds is not None and time.perf_counter() - began > seconds:
             break
-        child = mutate(best, space, rng, focus)
+        now = replace(space, pool=tuple(pool))
+        child = mutate(best, now, rng, focus)
         if rng.random() < 0.3:
-            child = mutate(child, space, rng, focus)
+            child = mutate(child, now, rng, focus)
         key = hashlib.sha1(child.text().encode()).hexdigest()
         if key in seen:
             continue
@@ -370,26 +434,42 @@ def search(
             log.append({"step": step, "outcome": "rejected by the loader"})
             continue
         ev = screen(rules, courses, weights)
-        if ev.clean and cases and ev.cost <= best_ev.cost:
-            ev.verify = verify_cases(rules, cases, max_states)
-            ev.cost += weights.violated * sum(bool(v["violated"]) for v in ev.verify)
+        if cases:
+            # verify when the screen is clean or better than the best's; otherwise assume the
+            # best's verification failures (only a verification can lower that part)
+            if ev.clean or ev.cost < best_screen:
+                ev.verify = verify_cases(rules, cases, max_states)
+                ev.cost += weights.violated * sum(bool(v["violated"]) for v in ev.verify)
+            else:
+                ev.cost += weights.violated * _violations(best_ev)
+        screen_cost = ev.cost - weights.violated * _violations(ev)
         accepted = ev.cost <= best_ev.cost
         log.append(_entry(step, "accepted" if accepted else "worse", child, ev, accepted))
         if progress is not None:
             progress(log[-1])
-        if _feedback(ev, courses, cases, focus, feedback_seeds):
+        if _feedback(ev, courses, cases, focus, feedback_seeds, pool):
             # the courses changed: the best so far is scored again on them
-            re = evaluate(best, courses, cases, weights, max_states)
+            re = evaluate(best, courses, cases, weights, max_states, always_verify=True)
             assert re is not None
             best_ev = re
+            best_screen = re.cost - weights.violated * _violations(re)
             accepted = ev.cost <= best_ev.cost
         if accepted:
-            best, best_ev = child, ev
+            best, best_ev, best_screen = child, ev, screen_cost
     return SearchResult(best, best_ev, log, courses, cases)
 
 
+def _violations(ev: Evaluation) -> int:
+    return sum(bool(v["violated"]) for v in ev.verify) if ev.verify else 0
+
+
 def _feedback(
-    ev: Evaluation, courses: list[Course], cases: list[VerifyCase], focus: dict[str, float], seeds: int
+    ev: Evaluation,
+    courses: list[Course],
+    cases: list[VerifyCase],
+    focus: dict[str, float],
+    seeds: int,
+    pool: list[RuleBlock] | None = None,
 ) -> bool:
     """Turn a counterexample into a regression case, a course and a focus on its rules."""
     changed = False
@@ -403,6 +483,11 @@ def _feedback(
             cases.insert(0, case)
         for name in row.get("trace_rules", []):
             focus[name] = focus.get(name, 0.0) + 2.0
+        if pool is not None:
+            for text in row.get("repair_rules", []):
+                for block in parse_genome("name: x\n" + text).rules:
+                    if all((b.actions, b.rows) != (block.actions, block.rows) for b in pool):
+                        pool.append(replace(block, name=f"F{len(pool) + 1}"))
         course = Course(
             shape, terrain, rounds=max(50, 4 * row.get("trace_length", 10)), seeds=seeds, scheduler=scheduler
         )
