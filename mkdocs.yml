@@ -76,3 +76,4 @@ nav:
       - verification.md
       - runtime.md
       - search.md
+      - speed.md

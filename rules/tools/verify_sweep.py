@@ -1,0 +1,61 @@
+"""Print a markdown table of exhaustive verifications of rule sets over a family of obstacles.
+
+    .venv/bin/python rules/tools/verify_sweep.py --rules eight,rules/eight_pits.rules --family low
+    .venv/bin/python rules/tools/verify_sweep.py --rules twentytwo,rules/twentytwo_a5.rules --family high
+
+``low``: 3x2, 4x2, 3x3, 4x3 over pits 1-3 wide, bumps 1-2 wide and steps, of every height or
+depth 1..H-1 (the 8-rule set's claim). ``high``: 3x2, 4x2, 3x3 over walls 1 wide and steps of
+height H..2H (the 22-rule set's). Round-robin; every row is one ``ca-env verify`` command.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from ca_env.verify import verify
+
+
+def cases(family: str):
+    if family == "low":
+        for shape, w, h in (("3x2", 3, 2), ("4x2", 4, 2), ("3x3", 3, 3), ("4x3", 4, 3)):
+            for d in range(1, h):
+                for pw in (1, 2, 3):
+                    yield shape, f"pits:x={w + 1},d={d},w={pw},gap=6,n=1"
+                for bw in (1, 2):
+                    yield shape, f"bumps:x={w + 1},h={d},w={bw},gap=6,n=1"
+                yield shape, f"step:x={w + 1},h={d}"
+    else:
+        for shape, w, h in (("3x2", 3, 2), ("4x2", 4, 2), ("3x3", 3, 3)):
+            for kind in ("wall", "step"):
+                for height in range(h, 2 * h + 1):
+                    yield (
+                        shape,
+                        (
+                            f"wall:x={w + 1},h={height},w=1"
+                            if kind == "wall"
+                            else f"step:x={w + 1},h={height}"
+                        ),
+                    )
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rules", required=True, help="comma-separated names or paths")
+    p.add_argument("--family", choices=("low", "high"), required=True)
+    p.add_argument("--max-states", type=int, default=5_000_000)
+    args = p.parse_args()
+    print("| rules | shape | terrain | states | complete | safety | deadlock-free | progress |")
+    print("|---|---|---|---:|---|---|---|---|")
+    for name in args.rules.split(","):
+        for shape, terrain in cases(args.family):
+            r = verify(name, shape, terrain, "round-robin", max_states=args.max_states)
+            v = r.verdicts
+            print(
+                f"| {r.rules} | {shape} | {terrain} | {r.states} | {'yes' if r.complete else 'no'} "
+                f"| {v['safety']} | {v['deadlock_free']} | {v['progress']} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
