@@ -75,4 +75,5 @@ nav:
       - ARCHITECTURE.md
       - verification.md
       - runtime.md
+      - search.md
       - speed.md

@@ -196,7 +196,8 @@ def _cached(name: str, make) -> bytes:
     if not path.is_file():
         path.parent.mkdir(parents=True, exist_ok=True)
         data = make()
-        tmp = path.with_suffix(".tmp")
+        # a name of this process's own: builds in parallel (test workers) share the cache
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
         tmp.write_bytes(data)
         tmp.replace(path)
     return path.read_bytes()
@@ -213,7 +214,7 @@ def _png(img) -> bytes:
 def _gif(frames, fps: int = 10) -> bytes:
     from ca_env.core.render import save_gif
 
-    path = CACHE / _KEY / "tmp-film.gif"
+    path = CACHE / _KEY / f"tmp-film-{os.getpid()}.gif"  # per process: parallel builds share CACHE
     path.parent.mkdir(parents=True, exist_ok=True)
     save_gif(frames, path, fps=fps)
     data = path.read_bytes()
