@@ -69,6 +69,7 @@ def speculative_pass(
     acted,
     rnd,
     executed,
+    async_conn,
 ):
     """Walk each world's remaining turns in order, executing those whose decision is still valid.
 
@@ -78,10 +79,15 @@ def speculative_pass(
     been deferred k times may move k cells before it acts). Invalid turns are deferred and
     marked, so later turns that could observe them, or be observed by them, wait as well:
     the order of every pair of interacting turns is kept, and only commuting ones are swapped.
+    With ``async_conn`` connectivity is settled after every move, as the async kernel does; then
+    no turn is swapped (a pass stops at the first invalid turn), since two moves that commute
+    locally, e.g. in different layers, can split and heal the robot in one order and not the other.
     """
     height = stamp.shape[2]
     width = stamp.shape[3]
     for b in nb.prange(turns.shape[0]):
+        wpos = np.empty((1, pos.shape[1], 3), dtype=np.int64)
+        stack = np.empty(pos.shape[1], dtype=np.int64)
         for i in range(pos.shape[1]):
             seen[b, i] = 0
         for t in range(turns.shape[1]):
@@ -97,6 +103,8 @@ def speculative_pass(
                     if stamp[b, z, yy, xx] == pass_id:
                         clean = False
             if not clean:
+                if async_conn:
+                    break  # keep the schedule's order exactly: connectivity is read after every move
                 seen[b, i] += 1
                 reach = seen[b, i]
                 for yy in range(max(0, gy - reach), min(height, gy + reach + 1)):
@@ -118,6 +126,8 @@ def speculative_pass(
             acted[b] += 1
             stamp[b, z, gy, gx] = pass_id
             K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
+            if async_conn and d != 0:
+                K.check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack)
             stamp[b, z, pos[b, i, 1] - y0, pos[b, i, 0] - x0[b]] = pass_id
             n = stats[b, K.S_LOGGED]
             if n < log.shape[1]:
@@ -313,6 +323,7 @@ class PolicyRunner:
                 speculative_pass(
                     w.cells, w.pos, w.state, w.stats, w.x0, w.y0, turns, done, decision_at, moves, new_states,
                     self.policy.radius, self._stamp, self._pass_id, seen, self.log, acted, rnd, executed,
+                    self.check_connectivity and self.scheduler == "async",
                 )  # fmt: skip
                 self._count_rules(wb, rules, executed)
             # a round in which nobody acted is a deadlock only for a deterministic policy
