@@ -39,3 +39,13 @@ def _load_learned(path: str) -> Policy:
 
 
 POLICY_LOADERS[".zip"] = _load_learned
+
+
+def _load_torch(path: str) -> Policy:
+    """Torch-native checkpoints (``train/torch_ppo.py``): read with ``weights_only=True``."""
+    from ca_env.policies.torch_native import load_torch_policy
+
+    return load_torch_policy(path)
+
+
+POLICY_LOADERS[".pt"] = _load_torch
