@@ -133,6 +133,30 @@ def masked_logits(logits, mask):
     return logits.masked_fill(~mask, -torch.inf)
 
 
+class Groups:
+    """A rollout's rows grouped once: distinct observations (``table``, float32) and distinct
+    (observation, mask, action) triples, with each row's index into both."""
+
+    def __init__(self, obs, mask, act, logp_old) -> None:
+        import torch
+
+        first, inverse = distinct(obs.numpy())
+        self.table = obs[torch.from_numpy(first)].float()
+        self.row_obs = torch.from_numpy(inverse)
+        bits = mask.numpy().astype(np.int64) @ (np.int64(1) << np.arange(mask.shape[1], dtype=np.int64))
+        n_act = mask.shape[1]
+        key = (inverse.astype(np.int64) << np.int64(n_act)) | bits
+        key = key * n_act + act.numpy()
+        _, gfirst, ginv = np.unique(key, return_index=True, return_inverse=True)
+        gfirst_t = torch.from_numpy(gfirst)
+        self.size = len(gfirst)
+        self.row_group = torch.from_numpy(ginv.reshape(-1))
+        self.obs_of = self.row_obs[gfirst_t]
+        self.mask = mask[gfirst_t]
+        self.act = act[gfirst_t]
+        self.logp_old = logp_old[gfirst_t]
+
+
 class Trainer:
     """The rollout buffer, the env and the agent; :meth:`cycle` is one rollout + one update."""
 
@@ -150,7 +174,7 @@ class Trainer:
         self.obs_size = int(np.prod(obs.shape[2:]))
         self.n_actions = mask.shape[2]
         self.agent = build_agent(self.obs_size, self.n_actions, common.net_arch(cfg), cfg.stay_bias)
-        self.optim = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+        self.optim = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True)
         T, M = cfg.n_steps, self.M
         self.buf_obs = torch.zeros((T, M, self.obs_size), dtype=torch.int8)
         self.buf_mask = torch.zeros((T, M, self.n_actions), dtype=torch.bool)
@@ -239,18 +263,56 @@ class Trainer:
         act, logp_old = self.buf_act.reshape(-1), self.buf_logp.reshape(-1)
         adv, ret = adv.reshape(-1), ret.reshape(-1)
         total = obs.shape[0]
-        if cfg.dedup:  # the rollout's distinct observations, once
-            first, inverse = distinct(obs.numpy())
-            table, row_of = obs[torch.from_numpy(first)].float(), torch.from_numpy(inverse)
+        eps = cfg.clip_range
+        if cfg.dedup:
+            groups = Groups(obs, mask, act, logp_old)
 
-        def forward(net, idx):
-            if not cfg.dedup:
-                return net(obs[idx].float())
-            if len(table) <= len(idx) // 4:  # few distinct windows: run them all, skip the unique
-                return net(table)[row_of[idx]]
-            used, back = torch.unique(row_of[idx], return_inverse=True)
-            return net(table[used])[back]
+        def row_losses(i, j):
+            """The textbook per-row losses (``--no-dedup``)."""
+            logp_all = torch.log_softmax(masked_logits(agent.actor(obs[i].float()), mask[i]), 1)
+            ratio = torch.exp(logp_all.gather(1, act[i, None]).squeeze(1) - logp_old[i])
+            a = adv[i]
+            a = (a - a.mean()) / (a.std() + 1e-8)
+            pg = torch.max(-a * ratio, -a * ratio.clamp(1 - eps, 1 + eps)).mean()
+            ent = -(logp_all.exp() * logp_all.masked_fill(~mask[i], 0.0)).sum(1).mean()
+            v = agent.critic(obs[j].float()).squeeze(1)
+            v_loss = 0.5 * ((v - ret[j]) ** 2).mean()
+            with torch.no_grad():
+                clip = ((ratio - 1).abs() > eps).float().mean()
+                kl = ((ratio - 1) - torch.log(ratio)).mean()
+            return pg, ent, v_loss, clip, kl
 
+        def group_losses(i, j):
+            """The same losses summed per group of identical (observation, mask, action) rows:
+            they share logits, the old log-probability and so the ratio, and the clipped
+            objective of a group is its positive advantages times min(r, 1+eps) plus its negative
+            ones times max(r, 1-eps); the value loss per distinct observation needs only the
+            count, sum and sum of squares of its returns. Exact, and the networks run on the
+            rollout's distinct observations only."""
+            g, n = groups, len(i)
+            a = adv[i]
+            a = (a - a.mean()) / (a.std() + 1e-8)
+            gi = g.row_group[i]
+            pos = torch.zeros(g.size).index_add_(0, gi, a.clamp(min=0))
+            neg = torch.zeros(g.size).index_add_(0, gi, a.clamp(max=0))
+            cnt = torch.zeros(g.size).index_add_(0, gi, torch.ones(n))
+            logp_all = torch.log_softmax(masked_logits(agent.actor(g.table)[g.obs_of], g.mask), 1)
+            ratio = torch.exp(logp_all.gather(1, g.act[:, None]).squeeze(1) - g.logp_old)
+            pg = -(pos * torch.clamp(ratio, max=1 + eps) + neg * torch.clamp(ratio, min=1 - eps)).sum() / n
+            ent_g = -(logp_all.exp() * logp_all.masked_fill(~g.mask, 0.0)).sum(1)
+            ent = (cnt * ent_g).sum() / n
+            oj = g.row_obs[j]
+            r = ret[j]
+            nv = torch.zeros(len(g.table)).index_add_(0, oj, torch.ones(len(j)))
+            sv = torch.zeros(len(g.table)).index_add_(0, oj, r)
+            v = agent.critic(g.table).squeeze(1)
+            v_loss = 0.5 * ((nv * v * v - 2 * v * sv).sum() + (r * r).sum()) / len(j)
+            with torch.no_grad():
+                clip = (cnt * ((ratio - 1).abs() > eps).float()).sum() / n
+                kl = (cnt * ((ratio - 1) - torch.log(ratio))).sum() / n
+            return pg, ent, v_loss, clip, kl
+
+        losses = group_losses if cfg.dedup else row_losses
         choice = mask.sum(1) > 1 if cfg.drop_forced else torch.ones(total, dtype=torch.bool)
         pi_idx = torch.nonzero(choice).squeeze(1)
         mb = common.minibatch_size(cfg, self.M)
@@ -262,35 +324,18 @@ class Trainer:
             perm = torch.randperm(total, generator=self.rng)
             pperm = pi_idx[torch.randperm(len(pi_idx), generator=self.rng)]
             for k in range(n_mb):
-                loss = torch.zeros(())
                 i = pperm[k * pi_mb : (k + 1) * pi_mb]
-                if len(i) > 1:
-                    logits = masked_logits(forward(agent.actor, i), mask[i])
-                    logp_all = torch.log_softmax(logits, 1)
-                    logp = logp_all.gather(1, act[i, None]).squeeze(1)
-                    ratio = torch.exp(logp - logp_old[i])
-                    a = adv[i]
-                    a = (a - a.mean()) / (a.std() + 1e-8)
-                    pg = torch.max(
-                        -a * ratio, -a * ratio.clamp(1 - cfg.clip_range, 1 + cfg.clip_range)
-                    ).mean()
-                    p = logp_all.exp()
-                    ent = -(p * logp_all.masked_fill(~mask[i], 0.0)).sum(1).mean()
-                    loss = pg - cfg.ent_coef * ent
-                    with torch.no_grad():
-                        stats["pg_loss"] += float(pg)
-                        stats["entropy"] += float(ent)
-                        stats["clipfrac"] += float(((ratio - 1).abs() > cfg.clip_range).float().mean())
-                        stats["approx_kl"] += float(((ratio - 1) - torch.log(ratio)).mean())
                 j = perm[k * mb : (k + 1) * mb]
-                v = forward(agent.critic, j).squeeze(1)
-                v_loss = 0.5 * ((v - ret[j]) ** 2).mean()
-                loss = loss + cfg.vf_coef * v_loss
+                if len(i) < 2:  # no choice was made in this rollout: only the value learns
+                    i = j[:2]
+                pg, ent, v_loss, clip, kl = losses(i, j)
+                loss = pg - cfg.ent_coef * ent + cfg.vf_coef * v_loss
                 self.optim.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
                 self.optim.step()
-                stats["v_loss"] += float(v_loss.detach())
+                for key, val in zip(stats, (pg, v_loss, ent, clip, kl), strict=True):
+                    stats[key] += float(val.detach())
                 count += 1
         self.updates += 1
         out = {k: v / max(count, 1) for k, v in stats.items()}
