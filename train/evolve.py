@@ -1,0 +1,307 @@
+"""Evolutionary search over 3x3 lookup-table controllers, scored in the compiled rule kernel.
+
+A stateless 3x3 controller is one move per neighbourhood: a table of 3**8 = 6,561 entries
+(:class:`ca_env.policies.table.LookupTablePolicy`). Each entry may only take a move that is legal
+for its neighbourhood and, with ``--shield`` (default), also passes the local-connectivity test
+(:func:`ca_env.core.local.local_safety_table`): under the paper's round-robin each move then
+keeps the robot connected, so no candidate can ever split.
+
+Every candidate is turned into a rule file (``LookupTablePolicy.to_rules``), parsed and
+physics-checked by the loader (:func:`ca_env.rulelang.parse_rules`) and run by the compiled
+:class:`ca_env.core.simulator.Simulator` (random round-robin) on flat robots of several sizes.
+Fitness is the minimum over shapes and worlds of velocity / the 5-rule set's velocity on that
+shape (same rounds, same seeds), and 0 for any split; ties break on the mean ratio.
+
+The search is a (mu + lambda) evolution strategy: each offspring copies a parent chosen among
+the mu best and re-draws a few table entries (among those with a choice of move) at random,
+the result is a rule file by construction. The initial population holds the 3x3 crop of the
+5-rule set (its cells at dx=+2 dropped), shielded, and random tables. Example::
+
+    .venv/bin/python train/evolve.py --generations 200 --seed 0 --out runs/evolve/evolved.rules
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+try:
+    from train import common
+except ImportError:  # run as a script: python train/evolve.py
+    import common  # type: ignore[no-redef]
+
+#: the 5-rule set cut to its 3x3 window (the column at dx=+2 dropped): the search's seed
+FIVE_3X3 = """\
+name: five-3x3
+exclusive: yes
+
+rule R1: move N
+    ? . #
+    . @ #
+    ? ? ?
+
+rule R2: move NE
+    ? . .
+    . @ #
+    ? ? ?
+
+rule R3: move E
+    ? ? ?
+    n @ .
+    ? # #
+
+rule R4: move SE
+    ? ? ?
+    n @ .
+    ? # .
+
+rule R5: move S
+    ? ? ?
+    # @ ?
+    # . ?
+"""
+
+
+@dataclass
+class Config:
+    """(mu + lambda) search over 3x3 lookup tables, fitness from the compiled kernel."""
+
+    shapes: str = "3x2,6x3,10x5,20x10"
+    """flat robot shapes the fitness takes the minimum over, comma separated"""
+    rounds: int = 600
+    """rounds per evaluation run"""
+    worlds: int = 2
+    """seeds (worlds) per shape in an evaluation"""
+    mu: int = 4
+    """parents kept each generation"""
+    lam: int = 12
+    """offspring per generation"""
+    generations: int = 100
+    """generations (the search also stops at --time-budget-s)"""
+    time_budget_s: float = 0.0
+    """stop after this many seconds (0: no limit)"""
+    mutations: int = 3
+    """mean number of table entries re-drawn per offspring (Poisson, at least 1)"""
+    shield: bool = True
+    """restrict every entry to split-safe moves (local_safety_table): no candidate can split"""
+    looks: int = 8
+    """times per run the modules' windows are recorded (mutations go mostly to visited entries)"""
+    visited_share: float = 0.9
+    """share of mutations drawn among the parent's visited table entries with a choice"""
+    init: str = "baselines/learned/mppo-spaced-shield-r1.rules"
+    """rule files (3x3, stateless) tabulated into the initial population, comma separated"""
+    init_random: int = 4
+    """random tables in the initial population (beside the 5-rule set's 3x3 crop)"""
+    seed: int = 0
+    """seed of the search and of the evaluation worlds"""
+    out: str = "runs/evolve/evolved.rules"
+    """where the best table goes as a rule file (its log as .json beside it)"""
+
+
+def allowed_moves(shield: bool) -> list[np.ndarray]:
+    """Per table entry, the moves it may take (stay always among them)."""
+    from ca_env.core.local import local_safety_table, neighbourhood_space
+    from ca_env.policies.table import legal_masks_of
+
+    masks = legal_masks_of(neighbourhood_space())
+    if shield:
+        masks = masks & local_safety_table()
+    masks = masks | 1
+    return [np.flatnonzero((int(m) >> np.arange(9)) & 1) for m in masks]
+
+
+def five_crop_table(allowed: list[np.ndarray]) -> np.ndarray:
+    """The 5-rule set's 3x3 crop tabulated, every move outside ``allowed`` replaced by stay."""
+    from ca_env.policies.rulesets import RulePolicy
+    from ca_env.policies.table import LookupTablePolicy
+    from ca_env.rulelang import parse_rules
+
+    policy = RulePolicy(parse_rules(FIVE_3X3, "<five-3x3>"))
+    moves = LookupTablePolicy.from_policy(policy).moves.copy()
+    ok = np.array([m in a for m, a in zip(moves, allowed, strict=True)])
+    moves[~ok] = 0
+    return moves
+
+
+def rules_of(moves: np.ndarray, name: str, comment: str = ""):
+    """(rule text, parsed RuleSet) of a table; None when it never moves."""
+    from ca_env.policies.table import LookupTablePolicy
+    from ca_env.rulelang import parse_rules
+
+    try:
+        text = LookupTablePolicy(moves, name=name).to_rules(comment=comment)
+    except ValueError:
+        return None
+    return text, parse_rules(text, f"<{name}>")
+
+
+def window_codes(world) -> np.ndarray:
+    """Table indices (neighbourhood_space order) of every module's 3x3 window now."""
+    from ca_env.core.geometry import MODULE
+    from ca_env.core.local import NEIGHBOURS, neighbourhoods
+
+    b_idx = np.repeat(np.arange(world.batch), world.modules)
+    i_idx = np.tile(np.arange(world.modules), world.batch)
+    cats = neighbourhoods(world, b_idx, i_idx, 1)
+    code = np.zeros(len(cats), dtype=np.int64)
+    for row, col in NEIGHBOURS:
+        code = code * 3 + np.minimum(cats[:, row, col], MODULE)
+    return code
+
+
+def velocities(
+    rules, shape: str, rounds: int, worlds: int, seed: int, looks: int = 0
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """Per-world velocity of a rule set on flat ground, the number of worlds that split, and the
+    table entries seen at ``looks`` evenly spaced rounds."""
+    from ca_env.core.simulator import Simulator
+
+    sim = Simulator(rules, shape=shape, batch=worlds, seed=seed)
+    seen = []
+    if looks:
+        for k in range(looks):
+            sim.run(rounds * (k + 1) // looks - sim.rounds)
+            seen.append(window_codes(sim.world))
+    else:
+        sim.run(rounds)
+    summ = sim.summaries()
+    codes = np.unique(np.concatenate(seen)) if seen else np.zeros(0, dtype=np.int64)
+    return np.array([s.velocity for s in summ]), sum(s.splits > 0 or s.components > 1 for s in summ), codes
+
+
+class Fitness:
+    def __init__(self, cfg: Config) -> None:
+        from ca_env.rulelang import load_rules
+
+        self.cfg = cfg
+        self.shapes = [s.strip() for s in cfg.shapes.split(",") if s.strip()]
+        five = load_rules("five")
+        self.ref = {
+            s: float(velocities(five, s, cfg.rounds, cfg.worlds, cfg.seed)[0].mean()) for s in self.shapes
+        }
+        self.evaluations = 0
+        self.module_updates = 0
+        self.sim_seconds = 0.0
+
+    def __call__(self, moves: np.ndarray) -> tuple[float, float, dict[str, float], np.ndarray]:
+        """(min ratio, mean ratio, ratio per shape, table entries the robots visited)."""
+        cfg = self.cfg
+        built = rules_of(moves, "candidate")
+        self.evaluations += 1
+        if built is None:
+            return 0.0, 0.0, {}, np.zeros(0, dtype=np.int64)
+        _, rules = built
+        ratios: dict[str, float] = {}
+        start = time.perf_counter()
+        worst = np.inf
+        visited = []
+        for s in self.shapes:
+            v, split, codes = velocities(rules, s, cfg.rounds, cfg.worlds, cfg.seed, looks=cfg.looks)
+            visited.append(codes)
+            w, h = (int(x) for x in s.split("x")[:2])
+            self.module_updates += w * h * cfg.rounds * cfg.worlds
+            ratios[s] = float(v.min() / self.ref[s])
+            if split:
+                ratios[s] = 0.0
+            worst = min(worst, ratios[s])
+        self.sim_seconds += time.perf_counter() - start
+        return float(worst), float(np.mean(list(ratios.values()))), ratios, np.unique(np.concatenate(visited))
+
+
+def main(cfg: Config) -> dict:
+    rng = np.random.default_rng(cfg.seed)
+    allowed = allowed_moves(cfg.shield)
+    choice = np.array([len(a) > 1 for a in allowed])
+    choice_idx = np.flatnonzero(choice)
+    fitness = Fitness(cfg)
+    print(
+        f"5-rule velocity per shape: {fitness.ref}; {len(choice_idx)} table entries with a choice", flush=True
+    )
+
+    def random_table() -> np.ndarray:
+        moves = np.zeros(3**8, dtype=np.int64)
+        for k in choice_idx:
+            if rng.random() < 0.5:
+                moves[k] = rng.choice(allowed[k])
+        return moves
+
+    def mutate(moves: np.ndarray, visited: np.ndarray) -> np.ndarray:
+        child = moves.copy()
+        live = visited[choice[visited]] if len(visited) else choice_idx
+        for _ in range(max(1, rng.poisson(cfg.mutations))):
+            pool = live if len(live) and rng.random() < cfg.visited_share else choice_idx
+            k = rng.choice(pool)
+            child[k] = rng.choice(allowed[k])
+        return child
+
+    def tabulated(path: str) -> np.ndarray:
+        from ca_env.policies.rulesets import RulePolicy
+        from ca_env.policies.table import LookupTablePolicy
+
+        moves = LookupTablePolicy.from_policy(RulePolicy(path)).moves.copy()
+        moves[[m not in a for m, a in zip(moves, allowed, strict=True)]] = 0
+        return moves
+
+    start = time.perf_counter()
+    pop = [five_crop_table(allowed)] + [tabulated(p) for p in cfg.init.split(",") if p.strip()]
+    pop += [random_table() for _ in range(cfg.init_random)]
+    scored = [(fitness(m), m) for m in pop]
+    curve = []
+    gen = 0
+    for gen in range(cfg.generations):
+        if cfg.time_budget_s and time.perf_counter() - start > cfg.time_budget_s:
+            break
+        scored.sort(key=lambda t: (t[0][0], t[0][1]), reverse=True)
+        parents = scored[: cfg.mu]
+        picks = [parents[rng.integers(len(parents))] for _ in range(cfg.lam)]
+        kids = [mutate(p[1], p[0][3]) for p in picks]
+        scored = parents + [(fitness(m), m) for m in kids]
+        best = max(scored, key=lambda t: (t[0][0], t[0][1]))
+        curve.append(
+            {"generation": gen, "evaluations": fitness.evaluations, "best_min": best[0][0], "best_mean": best[0][1],
+             "wall_s": round(time.perf_counter() - start, 1)}
+        )  # fmt: skip
+        if gen % 5 == 0:
+            print(f"gen {gen} evals {fitness.evaluations} best min {best[0][0]:.3f} mean {best[0][1]:.3f} "
+                  f"{ {k: round(v, 3) for k, v in best[0][2].items()} }", flush=True)  # fmt: skip
+    wall = time.perf_counter() - start
+    (best_min, best_mean, ratios, _), moves = max(scored, key=lambda t: (t[0][0], t[0][1]))
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    comment = (
+        f"{out.name}: a 3x3 lookup table found by train/evolve.py ((mu+lambda) search, compiled kernel)\n"
+        f"fitness: min over {cfg.shapes} of velocity / 5-rule velocity = {best_min:.3f}\n"
+        f"command: {' '.join(sys.argv)}"
+    )
+    built = rules_of(moves, out.stem, comment)
+    report = {
+        "config": asdict(cfg),
+        "five_velocity": fitness.ref,
+        "best_min_ratio": best_min,
+        "best_mean_ratio": best_mean,
+        "best_ratios": ratios,
+        "generations": gen + 1,
+        "evaluations": fitness.evaluations,
+        "module_updates": fitness.module_updates,
+        "module_updates_per_sim_s": round(fitness.module_updates / max(fitness.sim_seconds, 1e-9)),
+        "wall_s": round(wall, 1),
+        "commit": common.git_commit(),
+        "command": " ".join(sys.argv),
+        "curve": curve,
+    }
+    if built is not None:
+        out.write_text(built[0], encoding="utf-8")
+        report["rules"] = str(out)
+        report["rule_count"] = len(built[1].rules)
+    out.with_suffix(".json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    print(json.dumps({k: v for k, v in report.items() if k != "curve"}, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main(common.parse_config(Config))
