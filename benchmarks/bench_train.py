@@ -14,7 +14,9 @@ defaults). Each learner runs one warm-up rollout/update cycle, then ``--cycles``
   also runs over agent-steps that have a single legal action).
 
 torch runs on ``--threads`` intra-op threads (``torch.set_num_threads``); numba on the calling
-thread. Figures are wall-clock on a possibly shared machine: the load average is printed.
+thread. Each figure is given per wall-clock second and per CPU second of this process (on a
+loaded, shared machine the CPU figure is the one that says what the code costs); the load
+average is printed.
 """
 
 from __future__ import annotations
@@ -61,10 +63,10 @@ def bench_bare(seconds: float) -> float:
 
     for _ in range(10):
         step()
-    total, start = 0, time.perf_counter()
+    total, start, cpu = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
         total += step()
-    return total / (time.perf_counter() - start)
+    return total / (time.perf_counter() - start), total / (time.process_time() - cpu)
 
 
 def bench_sb3(cycles: int) -> float:
@@ -76,25 +78,26 @@ def bench_sb3(cycles: int) -> float:
     model = MaskablePPO("MlpPolicy", env, **kwargs)
     per = cfg.n_steps * env.num_envs
     model.learn(per)  # warm-up cycle (compiles, allocates)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     model.learn(per * cycles, reset_num_timesteps=False)
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     env.close()
-    return per * cycles / wall
+    return per * cycles / wall, per * cycles / cpu
 
 
-def bench_torch(cycles: int, drop_forced: bool) -> tuple[float, float]:
+def bench_torch(cycles: int, drop_forced: bool) -> tuple[float, float, float]:
     trainer = torch_ppo.Trainer(_cfg(drop_forced=drop_forced))
     trainer.cycle()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     collect = 0.0
     for _ in range(cycles):
         t0 = time.perf_counter()
         trainer.collect()
         collect += time.perf_counter() - t0
         trainer.update()
-    wall = time.perf_counter() - start
-    return cycles * trainer.cfg.n_steps * trainer.M / wall, collect / wall
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    steps = cycles * trainer.cfg.n_steps * trainer.M
+    return steps / wall, steps / cpu, collect / wall
 
 
 def main() -> None:
@@ -115,17 +118,22 @@ def main() -> None:
         "cpus": os.cpu_count(),
         "load_average_before": os.getloadavg(),
     }
-    out["bare_env"] = bench_bare(args.seconds)
-    out["torch_ppo"], out["torch_ppo_collect_share"] = bench_torch(args.cycles, True)
-    out["torch_ppo_all_rows"], _ = bench_torch(args.cycles, False)
+    out["bare_env"], out["bare_env_per_cpu_s"] = bench_bare(args.seconds)
+    out["torch_ppo"], out["torch_ppo_per_cpu_s"], out["torch_ppo_collect_share"] = bench_torch(
+        args.cycles, True
+    )
+    out["torch_ppo_all_rows"], out["torch_ppo_all_rows_per_cpu_s"], _ = bench_torch(args.cycles, False)
     if not args.skip_sb3:
-        out["sb3_maskable_ppo"] = bench_sb3(args.cycles)
+        out["sb3_maskable_ppo"], out["sb3_maskable_ppo_per_cpu_s"] = bench_sb3(args.cycles)
     out["load_average_after"] = os.getloadavg()
     for k in ("torch_ppo", "torch_ppo_all_rows", "sb3_maskable_ppo"):
         if k in out:
             out[f"{k}_vs_bare"] = out[k] / out["bare_env"]
+            out[f"{k}_vs_bare_per_cpu_s"] = out[f"{k}_per_cpu_s"] / out["bare_env_per_cpu_s"]
     out["target_500k"] = out["torch_ppo"] >= 500_000
+    out["target_500k_per_cpu_s"] = out["torch_ppo_per_cpu_s"] >= 500_000
     out["target_0.25x_bare"] = out["torch_ppo_vs_bare"] >= 0.25
+    out["target_0.25x_bare_per_cpu_s"] = out["torch_ppo_vs_bare_per_cpu_s"] >= 0.25
     if args.json:
         print(json.dumps(out, indent=2))
         return

@@ -282,53 +282,68 @@ class Trainer:
                 kl = ((ratio - 1) - torch.log(ratio)).mean()
             return pg, ent, v_loss, clip, kl
 
-        def group_losses(i, j):
+        def group_sums(rows_pi, rows_v):
+            """For every minibatch of an epoch at once ((n_mb, rows) index tensors): the sums per
+            group the grouped losses need, in a few ops over all rows."""
+            g, n_mb = groups, rows_pi.shape[0]
+            a = adv[rows_pi]
+            a = (a - a.mean(1, keepdim=True)) / (a.std(1, keepdim=True) + 1e-8)
+            key = (torch.arange(n_mb)[:, None] * g.size + g.row_group[rows_pi]).reshape(-1)
+            pos = torch.zeros(n_mb * g.size).index_add_(0, key, a.clamp(min=0).reshape(-1))
+            neg = torch.zeros(n_mb * g.size).index_add_(0, key, a.clamp(max=0).reshape(-1))
+            cnt = torch.bincount(key, minlength=n_mb * g.size).float()
+            u = len(g.table)
+            vkey = (torch.arange(n_mb)[:, None] * u + g.row_obs[rows_v]).reshape(-1)
+            r = ret[rows_v]
+            nv = torch.bincount(vkey, minlength=n_mb * u).float()
+            sv = torch.zeros(n_mb * u).index_add_(0, vkey, r.reshape(-1))
+            rr = (r * r).sum(1)
+            shape = (n_mb, -1)
+            return (pos.view(shape), neg.view(shape), cnt.view(shape), nv.view(shape), sv.view(shape), rr,
+                    rows_pi.shape[1], rows_v.shape[1])  # fmt: skip
+
+        def group_losses(sums, k):
             """The same losses summed per group of identical (observation, mask, action) rows:
             they share logits, the old log-probability and so the ratio, and the clipped
             objective of a group is its positive advantages times min(r, 1+eps) plus its negative
             ones times max(r, 1-eps); the value loss per distinct observation needs only the
             count, sum and sum of squares of its returns. Exact, and the networks run on the
             rollout's distinct observations only."""
-            g, n = groups, len(i)
-            a = adv[i]
-            a = (a - a.mean()) / (a.std() + 1e-8)
-            gi = g.row_group[i]
-            pos = torch.zeros(g.size).index_add_(0, gi, a.clamp(min=0))
-            neg = torch.zeros(g.size).index_add_(0, gi, a.clamp(max=0))
-            cnt = torch.zeros(g.size).index_add_(0, gi, torch.ones(n))
+            g = groups
+            pos, neg, cnt, nv, sv, rr, n, nj = sums
+            pos, neg, cnt, nv, sv = pos[k], neg[k], cnt[k], nv[k], sv[k]
             logp_all = torch.log_softmax(masked_logits(agent.actor(g.table)[g.obs_of], g.mask), 1)
             ratio = torch.exp(logp_all.gather(1, g.act[:, None]).squeeze(1) - g.logp_old)
             pg = -(pos * torch.clamp(ratio, max=1 + eps) + neg * torch.clamp(ratio, min=1 - eps)).sum() / n
             ent_g = -(logp_all.exp() * logp_all.masked_fill(~g.mask, 0.0)).sum(1)
             ent = (cnt * ent_g).sum() / n
-            oj = g.row_obs[j]
-            r = ret[j]
-            nv = torch.zeros(len(g.table)).index_add_(0, oj, torch.ones(len(j)))
-            sv = torch.zeros(len(g.table)).index_add_(0, oj, r)
             v = agent.critic(g.table).squeeze(1)
-            v_loss = 0.5 * ((nv * v * v - 2 * v * sv).sum() + (r * r).sum()) / len(j)
+            v_loss = 0.5 * ((nv * v * v - 2 * v * sv).sum() + rr[k]) / nj
             with torch.no_grad():
                 clip = (cnt * ((ratio - 1).abs() > eps).float()).sum() / n
                 kl = (cnt * ((ratio - 1) - torch.log(ratio))).sum() / n
             return pg, ent, v_loss, clip, kl
 
-        losses = group_losses if cfg.dedup else row_losses
         choice = mask.sum(1) > 1 if cfg.drop_forced else torch.ones(total, dtype=torch.bool)
         pi_idx = torch.nonzero(choice).squeeze(1)
         mb = common.minibatch_size(cfg, self.M)
         n_mb = max(1, total // mb)
-        pi_mb = max(1, len(pi_idx) // n_mb)
+        if len(pi_idx) < 2 * n_mb:  # (almost) no choice was made in this rollout: use every row
+            pi_idx = torch.arange(total)
+        pi_mb = len(pi_idx) // n_mb
         stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "clipfrac": 0.0, "approx_kl": 0.0}
         count = 0
         for _ in range(cfg.n_epochs):
             perm = torch.randperm(total, generator=self.rng)
             pperm = pi_idx[torch.randperm(len(pi_idx), generator=self.rng)]
+            rows_pi = pperm[: n_mb * pi_mb].view(n_mb, pi_mb)
+            rows_v = perm[: n_mb * mb].view(n_mb, mb)
+            sums = group_sums(rows_pi, rows_v) if cfg.dedup else None
             for k in range(n_mb):
-                i = pperm[k * pi_mb : (k + 1) * pi_mb]
-                j = perm[k * mb : (k + 1) * mb]
-                if len(i) < 2:  # no choice was made in this rollout: only the value learns
-                    i = j[:2]
-                pg, ent, v_loss, clip, kl = losses(i, j)
+                if sums is not None:
+                    pg, ent, v_loss, clip, kl = group_losses(sums, k)
+                else:
+                    pg, ent, v_loss, clip, kl = row_losses(rows_pi[k], rows_v[k])
                 loss = pg - cfg.ent_coef * ent + cfg.vf_coef * v_loss
                 self.optim.zero_grad(set_to_none=True)
                 loss.backward()
