@@ -89,6 +89,9 @@ class Config:
     """mean number of table entries re-drawn per offspring (Poisson, at least 1)"""
     shield: bool = True
     """restrict every entry to split-safe moves (local_safety_table): no candidate can split"""
+    steady: bool = False
+    """measure velocity over the second half of each run only (a robot that only stretches east
+    slows down once it is a line; a gait keeps its speed)"""
     looks: int = 8
     """times per run the modules' windows are recorded (mutations go mostly to visited entries)"""
     visited_share: float = 0.9
@@ -155,7 +158,7 @@ def window_codes(world) -> np.ndarray:
 
 
 def velocities(
-    rules, shape: str, rounds: int, worlds: int, seed: int, looks: int = 0
+    rules, shape: str, rounds: int, worlds: int, seed: int, looks: int = 0, steady: bool = False
 ) -> tuple[np.ndarray, int, np.ndarray]:
     """Per-world velocity of a rule set on flat ground, the number of worlds that split, and the
     table entries seen at ``looks`` evenly spaced rounds."""
@@ -163,15 +166,20 @@ def velocities(
 
     sim = Simulator(rules, shape=shape, batch=worlds, seed=seed)
     seen = []
-    if looks:
-        for k in range(looks):
-            sim.run(rounds * (k + 1) // looks - sim.rounds)
+    half = None
+    chunks = max(looks, 2 if steady else 1)
+    for k in range(chunks):
+        sim.run(rounds * (k + 1) // chunks - sim.rounds)
+        if looks:
             seen.append(window_codes(sim.world))
-    else:
-        sim.run(rounds)
+        if half is None and sim.rounds >= rounds // 2:
+            half = (sim.rounds, sim.world.centroid_x().copy())
     summ = sim.summaries()
     codes = np.unique(np.concatenate(seen)) if seen else np.zeros(0, dtype=np.int64)
-    return np.array([s.velocity for s in summ]), sum(s.splits > 0 or s.components > 1 for s in summ), codes
+    velocity = np.array([s.velocity for s in summ])
+    if steady and half is not None and sim.rounds > half[0]:
+        velocity = (sim.world.centroid_x() - half[1]) / (sim.rounds - half[0])
+    return velocity, sum(s.splits > 0 or s.components > 1 for s in summ), codes
 
 
 class Fitness:
@@ -182,7 +190,8 @@ class Fitness:
         self.shapes = [s.strip() for s in cfg.shapes.split(",") if s.strip()]
         five = load_rules("five")
         self.ref = {
-            s: float(velocities(five, s, cfg.rounds, cfg.worlds, cfg.seed)[0].mean()) for s in self.shapes
+            s: float(velocities(five, s, cfg.rounds, cfg.worlds, cfg.seed, steady=cfg.steady)[0].mean())
+            for s in self.shapes
         }
         self.evaluations = 0
         self.module_updates = 0
@@ -201,7 +210,7 @@ class Fitness:
         worst = np.inf
         visited = []
         for s in self.shapes:
-            v, split, codes = velocities(rules, s, cfg.rounds, cfg.worlds, cfg.seed, looks=cfg.looks)
+            v, split, codes = velocities(rules, s, cfg.rounds, cfg.worlds, cfg.seed, cfg.looks, cfg.steady)
             visited.append(codes)
             w, h = (int(x) for x in s.split("x")[:2])
             self.module_updates += w * h * cfg.rounds * cfg.worlds
@@ -253,6 +262,7 @@ def main(cfg: Config) -> dict:
     scored = [(fitness(m), m) for m in pop]
     curve = []
     gen = 0
+    best_seen = -1.0
     for gen in range(cfg.generations):
         if cfg.time_budget_s and time.perf_counter() - start > cfg.time_budget_s:
             break
@@ -262,6 +272,14 @@ def main(cfg: Config) -> dict:
         kids = [mutate(p[1], p[0][3]) for p in picks]
         scored = parents + [(fitness(m), m) for m in kids]
         best = max(scored, key=lambda t: (t[0][0], t[0][1]))
+        if best[0][0] > best_seen:  # keep the best so far on disk (a long search may be cut short)
+            best_seen = best[0][0]
+            built = rules_of(
+                best[1], Path(cfg.out).stem, f"best so far: generation {gen}, fitness {best_seen:.3f}"
+            )
+            if built is not None:
+                Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+                Path(cfg.out).with_suffix(".partial.rules").write_text(built[0], encoding="utf-8")
         curve.append(
             {"generation": gen, "evaluations": fitness.evaluations, "best_min": best[0][0], "best_mean": best[0][1],
              "wall_s": round(time.perf_counter() - start, 1)}
