@@ -27,6 +27,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -92,6 +93,9 @@ class Config:
     steady: bool = False
     """measure velocity over the second half of each run only (a robot that only stretches east
     slows down once it is a line; a gait keeps its speed)"""
+    select: Literal["min", "capped-mean"] = "min"
+    """rank candidates by (min ratio, mean ratio), or by the mean over shapes of min(ratio, 1)
+    first (rewards progress on any shape while the slowest is still at 0)"""
     looks: int = 8
     """times per run the modules' windows are recorded (mutations go mostly to visited entries)"""
     visited_share: float = 0.9
@@ -256,26 +260,33 @@ def main(cfg: Config) -> dict:
         moves[[m not in a for m, a in zip(moves, allowed, strict=True)]] = 0
         return moves
 
+    def key(item) -> tuple[float, ...]:
+        worst, mean, ratios = item[0][0], item[0][1], item[0][2]
+        if cfg.select == "min":
+            return worst, mean
+        capped = float(np.mean([min(r, 1.0) for r in ratios.values()])) if ratios else 0.0
+        return capped, worst, mean
+
     start = time.perf_counter()
     pop = [five_crop_table(allowed)] + [tabulated(p) for p in cfg.init.split(",") if p.strip()]
     pop += [random_table() for _ in range(cfg.init_random)]
     scored = [(fitness(m), m) for m in pop]
     curve = []
     gen = 0
-    best_seen = -1.0
+    best_seen: tuple[float, ...] = (-1.0,)
     for gen in range(cfg.generations):
         if cfg.time_budget_s and time.perf_counter() - start > cfg.time_budget_s:
             break
-        scored.sort(key=lambda t: (t[0][0], t[0][1]), reverse=True)
+        scored.sort(key=key, reverse=True)
         parents = scored[: cfg.mu]
         picks = [parents[rng.integers(len(parents))] for _ in range(cfg.lam)]
         kids = [mutate(p[1], p[0][3]) for p in picks]
         scored = parents + [(fitness(m), m) for m in kids]
-        best = max(scored, key=lambda t: (t[0][0], t[0][1]))
-        if best[0][0] > best_seen:  # keep the best so far on disk (a long search may be cut short)
-            best_seen = best[0][0]
+        best = max(scored, key=key)
+        if key(best) > best_seen:  # keep the best so far on disk (a long search may be cut short)
+            best_seen = key(best)
             built = rules_of(
-                best[1], Path(cfg.out).stem, f"best so far: generation {gen}, fitness {best_seen:.3f}"
+                best[1], Path(cfg.out).stem, f"best so far: generation {gen}, fitness {best[0][0]:.3f}"
             )
             if built is not None:
                 Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
@@ -288,7 +299,7 @@ def main(cfg: Config) -> dict:
             print(f"gen {gen} evals {fitness.evaluations} best min {best[0][0]:.3f} mean {best[0][1]:.3f} "
                   f"{ {k: round(v, 3) for k, v in best[0][2].items()} }", flush=True)  # fmt: skip
     wall = time.perf_counter() - start
-    (best_min, best_mean, ratios, _), moves = max(scored, key=lambda t: (t[0][0], t[0][1]))
+    (best_min, best_mean, ratios, _), moves = max(scored, key=key)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     comment = (
