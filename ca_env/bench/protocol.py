@@ -135,18 +135,21 @@ def _make_driver(policy: Policy, task: Task, seed: int) -> tuple[Any, str]:
             seed=seed,
         )
         return sim, "simulator"
+    return _policy_runner(policy, config, seed=seed, policy_seed=seed), "policy-runner"
+
+
+def _policy_runner(policy: Policy, config: EnvConfig, **seeding: Any) -> Any:
+    """The exact round-robin executor on the task's world (``seed=`` or ``seeds=``)."""
     from ca_env.policies.runner import PolicyRunner
 
-    runner = PolicyRunner(
+    return PolicyRunner(
         policy,
         shape=config.shape,
         terrain=config.terrain,
         scheduler=SCHEDULER,
-        seed=seed,
         check_connectivity=True,
-        policy_seed=seed,
+        **seeding,
     )
-    return runner, "policy-runner"
 
 
 @contextmanager
@@ -194,19 +197,9 @@ def evaluate_seeds(
     seeds = [int(s) for s in seeds]
     if len(seeds) <= 1 or not batches_seeds(policy):
         return [evaluate(policy, task, s, snapshot_every) for s in seeds]
-    from ca_env.policies.runner import PolicyRunner
-
     config = task_config(task)
     with _single_numba_thread():
-        runner = PolicyRunner(
-            policy,
-            shape=config.shape,
-            terrain=config.terrain,
-            scheduler=SCHEDULER,
-            seeds=seeds,
-            check_connectivity=True,
-            policy_seed=seeds[0],
-        )
+        runner = _policy_runner(policy, config, seeds=seeds, policy_seed=seeds[0])
         return _trace(runner, "policy-runner", task, snapshot_every)
 
 

@@ -12,7 +12,7 @@ evaluation exactly the inputs it saw in training, and masks illegal moves before
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,6 +64,34 @@ _RLLIB_ACTIVATION: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 }
 
 
+def mlp_layers(
+    weights: Mapping[str, np.ndarray], prefix: str, where: str
+) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """The linear layers ``prefix0``, ``prefix2``, ... of a torch MLP's state as (weight (out, in),
+    bias (out,)) float64 pairs, checked to chain (each layer's input is the previous output)."""
+    idx = sorted(
+        int(k[len(prefix) : -len(".weight")])
+        for k in weights
+        if k.startswith(prefix) and k.endswith(".weight") and k[len(prefix) : -len(".weight")].isdigit()
+    )
+    try:
+        layers = tuple(
+            (
+                np.asarray(weights[f"{prefix}{i}.weight"], np.float64),
+                np.asarray(weights[f"{prefix}{i}.bias"], np.float64),
+            )
+            for i in idx
+        )
+    except KeyError as err:
+        raise CheckpointError(f"{where}: layer without a bias ({err})") from None
+    shapes_ok = all(w.ndim == 2 and b.shape == (w.shape[0],) for w, b in layers)
+    if not shapes_ok or any(
+        nxt[0].shape[1] != w.shape[0] for (w, _), nxt in zip(layers, layers[1:], strict=False)
+    ):
+        raise CheckpointError(f"{where}: the layers of {prefix.rstrip('.') or 'the actor'} do not chain")
+    return layers
+
+
 @dataclass(frozen=True)
 class RLlibActor:
     """An RLlib PPO module's actor as a numpy forward pass: the actor encoder's MLP (activation
@@ -76,34 +104,27 @@ class RLlibActor:
 
     @classmethod
     def from_network(cls, net: RLlibNetwork, where: str) -> RLlibActor:
-        def layers(prefix: str) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
-            idx = sorted(
-                int(k[len(prefix) : -len(".weight")])
-                for k in net.weights
-                if k.startswith(prefix)
-                and k.endswith(".weight")
-                and k[len(prefix) : -len(".weight")].isdigit()
-            )
-            try:
-                out = tuple(
-                    (
-                        net.weights[f"{prefix}{i}.weight"].astype(np.float64),
-                        net.weights[f"{prefix}{i}.bias"].astype(np.float64),
-                    )
-                    for i in idx
-                )
-            except KeyError as err:
-                raise CheckpointError(f"{where}: layer without a bias ({err})") from None
-            for (w, b), (w2, _) in zip(out, out[1:], strict=False):
-                if w.ndim != 2 or b.shape != (w.shape[0],) or w2.shape[1] != w.shape[0]:
-                    raise CheckpointError(f"{where}: the layers of {prefix[:-1]} do not chain")
-            return out
-
-        encoder = layers("encoder.actor_encoder.net.mlp.")
-        head = layers("pi.net.mlp.")
+        encoder = mlp_layers(net.weights, "encoder.actor_encoder.net.mlp.", where)
+        head = mlp_layers(net.weights, "pi.net.mlp.", where)
         if not head:
             raise CheckpointError(f"{where}: no policy head (pi.net.mlp.*) in the module's weights")
+        if encoder and encoder[-1][0].shape[0] != head[0][0].shape[1]:
+            raise CheckpointError(f"{where}: the policy head does not fit the encoder")
         return cls(encoder, head, net.activation)
+
+    def check_fits(self, meta: dict[str, Any], where: str) -> None:
+        """Refuse a network whose input and output sizes are not what the checkpoint's
+        observation range and module states give."""
+        from ca_env.core.observe import num_channels
+
+        radius = int(meta["env_kwargs"]["obs_range"])
+        states = int(meta["env_kwargs"].get("num_states", 1))
+        obs_size = num_channels(states) * (2 * radius + 1) ** 2
+        if self.obs_size != obs_size or self.n_actions != NUM_ACTIONS * states:
+            raise CheckpointError(
+                f"{where}: the network maps {self.obs_size} inputs to {self.n_actions} actions; obs_range "
+                f"{radius} with {states} state(s) needs {obs_size} -> {NUM_ACTIONS * states}"
+            )
 
     @property
     def obs_size(self) -> int:
@@ -248,19 +269,10 @@ class LearnedPolicy(Policy):
     ) -> LearnedPolicy:
         """An RLlib checkpoint directory written by ``train/rllib_ppo.py`` (no torch, no Ray, no
         unpickled code: see :func:`ca_env.policies.checkpoint.read_rllib_checkpoint`)."""
-        from ca_env.core.observe import num_channels
-
         path = Path(path)
         meta, net = read_rllib_checkpoint(path)
         actor = RLlibActor.from_network(net, str(path))
-        radius = int(meta["env_kwargs"]["obs_range"])
-        states = int(meta["env_kwargs"].get("num_states", 1))
-        obs_size = num_channels(states) * (2 * radius + 1) ** 2
-        if actor.obs_size != obs_size or actor.n_actions != NUM_ACTIONS * states:
-            raise CheckpointError(
-                f"{path}: the module maps {actor.obs_size} inputs to {actor.n_actions} actions; obs_range "
-                f"{radius} with {states} state(s) needs {obs_size} -> {NUM_ACTIONS * states}"
-            )
+        actor.check_fits(meta, str(path))
         if deterministic is None:
             deterministic = bool(meta.get("deterministic", True))
         return cls(actor, meta, deterministic=deterministic, name=name or path.name)

@@ -22,11 +22,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from ca_env.core.geometry import NUM_ACTIONS
 from ca_env.policies.checkpoint import MAX_WEIGHTS_BYTES, CheckpointError, check_policy_meta
-from ca_env.policies.learned import LearnedPolicy, RLlibActor
+from ca_env.policies.learned import LearnedPolicy, RLlibActor, mlp_layers
 
 #: the "format" key of a torch-native checkpoint
 TORCH_FORMAT = "ca_env-torch-v1"
@@ -60,35 +57,11 @@ def read_torch_checkpoint(path: str | Path) -> tuple[dict[str, Any], RLlibActor]
     actor = blob.get("actor")
     if not isinstance(actor, dict) or not all(isinstance(v, torch.Tensor) for v in actor.values()):
         raise CheckpointError(f"{path}: 'actor' must be a dict of tensors")
-    idx = sorted(int(k[: -len(".weight")]) for k in actor if k.endswith(".weight") and k[:-7].isdigit())
-    try:
-        layers = tuple(
-            (
-                actor[f"{i}.weight"].detach().numpy().astype(np.float64),
-                actor[f"{i}.bias"].detach().numpy().astype(np.float64),
-            )
-            for i in idx
-        )
-    except KeyError as err:
-        raise CheckpointError(f"{path}: layer without a bias ({err})") from None
+    layers = mlp_layers({k: v.detach().numpy() for k, v in actor.items()}, "", str(path))
     if not layers:
         raise CheckpointError(f"{path}: the actor has no layers")
-    shapes_ok = all(w.ndim == 2 and b.shape == (w.shape[0],) for w, b in layers)
-    if not shapes_ok or any(
-        nxt[0].shape[1] != w.shape[0] for (w, _), nxt in zip(layers, layers[1:], strict=False)
-    ):
-        raise CheckpointError(f"{path}: the actor's layers do not chain")
     net = RLlibActor(encoder=layers[:-1], head=layers[-1:], activation="tanh")
-    from ca_env.core.observe import num_channels
-
-    radius = int(meta["env_kwargs"]["obs_range"])
-    states = int(meta["env_kwargs"].get("num_states", 1))
-    obs_size = num_channels(states) * (2 * radius + 1) ** 2
-    if net.obs_size != obs_size or net.n_actions != NUM_ACTIONS * states:
-        raise CheckpointError(
-            f"{path}: the actor maps {net.obs_size} inputs to {net.n_actions} actions; obs_range "
-            f"{radius} with {states} state(s) needs {obs_size} -> {NUM_ACTIONS * states}"
-        )
+    net.check_fits(meta, str(path))
     return meta, net
 
 
