@@ -7,7 +7,9 @@ splits; height 1 never uses R1 or R5; the 8-rule set crosses obstacles up to h-1
 split and deadlocks, still connected, at height h; on flat ground it moves like the 5-rule set.
 
 Where the simulator goes beyond or against that text, a test below documents what it does
-(``test_eight_rule_pits_split_narrow_robots``, ``test_eight_rule_crosses_pits_deeper_than_h``).
+(``test_rulesmd_eight_rule_pits_split_narrow_robots``, ``test_eight_rule_crosses_pits_deeper_than_h``).
+``eight`` is the searched 8-rule set (rules/eight.rules), which keeps the claims on pits too;
+``eight_rulesmd`` is rules.md's reconstruction, kept for the record of where it disagrees.
 """
 
 from __future__ import annotations
@@ -173,27 +175,35 @@ def test_eight_rule_crosses_pits_deeper_than_h() -> None:
     assert_no_split_and_across(sim, "pits d=5", 13 + 20)
 
 
-@pytest.mark.parametrize(
-    ("shape", "pit"),
-    [
-        ("3x2", "d=1,w=2"),
-        ("4x2", "d=1,w=3"),
-        ("3x3", "d=1,w=2"),
-        ("4x3", "d=2,w=2"),
-        ("3x4", "d=1,w=2"),
-        ("4x4", "d=3,w=2"),
-        ("5x4", "d=3,w=3"),
-    ],
-)
-def test_eight_rule_pits_split_narrow_robots(shape: str, pit: str) -> None:
-    """DISAGREES with rules.md ("crosses ... pits ... of height up to h-1 without a split"): a
-    narrow robot (3-5 wide) splits in every run on a pit of depth <= h-1 that is 2-3 wide. Robots
-    6+ wide crossed every pit tried (depth <= h, width <= 4). Kept as documented behaviour so a
-    rule-set change that fixes it shows up here."""
+NARROW_PITS = [
+    ("3x2", "d=1,w=2"),
+    ("4x2", "d=1,w=3"),
+    ("3x3", "d=1,w=2"),
+    ("4x3", "d=2,w=2"),
+    ("3x4", "d=1,w=2"),
+    ("4x4", "d=3,w=2"),
+    ("5x4", "d=3,w=3"),
+]
+
+
+@pytest.mark.parametrize(("shape", "pit"), NARROW_PITS)
+def test_rulesmd_eight_rule_pits_split_narrow_robots(shape: str, pit: str) -> None:
+    """DISAGREES with rules.md ("crosses ... pits ... of height up to h-1 without a split"): with
+    the reconstruction's 8-rule set a narrow robot (3-5 wide) splits in every run on a pit of
+    depth <= h-1 that is 2-3 wide (robots 6+ wide crossed every pit tried). Kept as documented
+    behaviour of ``eight_rulesmd``; the shipped ``eight`` crosses them (next test)."""
+    width = int(shape.split("x")[0])
+    spec = f"pits:x={width + 3},{pit},gap=5,n=2"
+    sim = run("eight_rulesmd", shape, spec, batch=16, rounds=300 + 100 * width)
+    assert all(s.disconnected_round is not None for s in sim.summaries())
+
+
+@pytest.mark.parametrize(("shape", "pit"), NARROW_PITS)
+def test_eight_rule_set_crosses_the_pits_the_reconstruction_splits_on(shape: str, pit: str) -> None:
     width = int(shape.split("x")[0])
     spec = f"pits:x={width + 3},{pit},gap=5,n=2"
     sim = run("eight", shape, spec, batch=16, rounds=300 + 100 * width)
-    assert all(s.disconnected_round is not None for s in sim.summaries())
+    assert_no_split_and_across(sim, spec, width + 3 + 20)
 
 
 @pytest.mark.parametrize("shape", ["3x2", "6x3", "10x5", "4x3x2"])

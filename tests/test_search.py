@@ -141,9 +141,9 @@ def test_twentytwo_a5_repairs_the_seed_716_deadlock() -> None:
     assert a5.all_hold
 
 
-def test_eight_pits_crosses_a_pit_eight_splits_in() -> None:
+def test_searched_eight_crosses_a_pit_the_reconstruction_splits_in() -> None:
     from ca_env.verify import verify
 
     case = ("3x2", "pits:x=4,d=1,w=2,gap=6,n=1")
-    assert verify("eight", *case, max_states=100_000).verdicts["safety"] == "violated"
-    assert verify(str(RULES / "eight_pits.rules"), *case, max_states=100_000).all_hold
+    assert verify("eight_rulesmd", *case, max_states=100_000).verdicts["safety"] == "violated"
+    assert verify("eight", *case, max_states=100_000).all_hold

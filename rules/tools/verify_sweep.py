@@ -1,6 +1,6 @@
 """Print a markdown table of exhaustive verifications of rule sets over a family of obstacles.
 
-    .venv/bin/python rules/tools/verify_sweep.py --rules eight,rules/eight_pits.rules --family low
+    .venv/bin/python rules/tools/verify_sweep.py --rules eight,eight_rulesmd --family low
     .venv/bin/python rules/tools/verify_sweep.py --rules twentytwo,rules/twentytwo_a5.rules --family high
 
 ``low``: 3x2, 4x2, 3x3, 4x3 over pits 1-3 wide, bumps 1-2 wide and steps, of every height or
