@@ -99,7 +99,9 @@ def test_width_two_splits_and_grows_window() -> None:
 
 def test_sync_skips_moves_like_reference() -> None:
     """Synchronous rounds skip moves that became illegal; the counts must agree too."""
-    sim, refs = run_both("eight_rulesmd", "3x2", "pits:x=12,d=2,w=2", "sync", seed=0, batch=3, chunks=[60, 90])
+    sim, refs = run_both(
+        "eight_rulesmd", "3x2", "pits:x=12,d=2,w=2", "sync", seed=0, batch=3, chunks=[60, 90]
+    )
     assert sum(r.skipped for r in refs) > 0, "no skipped move: the skip path went untested"
 
 
