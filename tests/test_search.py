@@ -147,3 +147,14 @@ def test_eight_pits_crosses_a_pit_eight_splits_in() -> None:
     case = ("3x2", "pits:x=4,d=1,w=2,gap=6,n=1")
     assert verify("eight", *case, max_states=100_000).verdicts["safety"] == "violated"
     assert verify(str(RULES / "eight_pits.rules"), *case, max_states=100_000).all_hold
+
+
+def test_minvel_course_fails_a_slow_set_and_counts_in_necessity() -> None:
+    """`@minvel=V`: a course whose mean velocity is below V is slow (costed, and a failure for
+    `necessity`); twentytwo walks flat 10x5 at about 0.074."""
+    fast = Course.parse("10x5@flat@rounds=200@seeds=2@minvel=0.05")
+    slow = Course.parse("10x5@flat@rounds=200@seeds=2@minvel=0.2")
+    assert (fast.minvel, slow.minvel) == (0.05, 0.2)
+    ev = screen(load_rules("twentytwo"), [fast, slow], Weights())
+    assert [r["slow"] for r in ev.screen] == [False, True]
+    assert "@minvel=0.2" in ev.screen[1]["course"]

@@ -4,6 +4,8 @@ neighbourhood, and its claims (climbs walls up to 2h, never splits) checked over
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +14,8 @@ from ca_env.core import kernels as K
 from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
 from ca_env.core.simulator import Simulator
 from ca_env.rulelang import load_rules
+from ca_env.search import Course, Weights, parse_genome, screen
+from ca_env.verify import VIOLATED, verify
 
 INACTIVE, ACTIVE = MODULE, MODULE + 1
 RING = [(0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1), (-1, 0), (-1, 1)]  # N clockwise
@@ -134,3 +138,45 @@ def test_async_does_not_split():
     sim, done = _cross("8x4", "wall:x=12,h=8,w=2", 14, seeds=16, budget=900, scheduler="async")
     assert (sim.world.stats[:, K.S_SPLIT] < 0).all()
     assert (done > 0).sum() >= 4  # most pass; some deadlock at the wall under async (reported)
+
+
+# -- every rule of twentytwo_a5 is necessary ------------------------------------------------------
+
+A5_FILE = Path(__file__).resolve().parent.parent / "rules" / "twentytwo_a5.rules"
+FLAT = "10x5@flat@rounds=600@seeds=8@minvel=0.07"  # twentytwo_a5: 0.0734
+WALL = "4x3@wall:x=6,h=6,w=2@rounds=440@seeds=64@goal=auto"
+# the rule each check needs; "verify:" checks are exhaustive (deadlock freedom and safety)
+NEEDED = {
+    FLAT: ("A1", "A2", "M1", "M2", "M3", "M5", "M6", "R1"),
+    WALL: ("A3", "A4", "M4", "M8", "R2", "R3", "R4", "R5"),
+    "verify:3x2@wall:x=4,h=3,w=1": ("A5",),
+    "verify:3x3@wall:x=4,h=4,w=1": ("M7",),
+}
+
+
+def _fails(rules, check: str) -> bool:
+    if check.startswith("verify:"):
+        shape, terrain = check[len("verify:") :].split("@")
+        res = verify(rules, shape, terrain, "round-robin", max_states=3_000_000)
+        assert res.complete
+        return res.verdicts["deadlock_free"] == VIOLATED or res.verdicts["safety"] == VIOLATED
+    row = screen(rules, [Course.parse(check)], Weights()).screen[0]
+    return bool(row["splits"] + row["deadlocks"] + row["missed_goal"] or row["slow"])
+
+
+def test_twentytwo_a5_passes_the_checks_that_show_its_rules_necessary():
+    rules = load_rules(str(A5_FILE))
+    assert sorted(r for names in NEEDED.values() for r in names) == sorted(rules.rule_names)
+    for check in NEEDED:
+        assert not _fails(rules, check), check
+
+
+@pytest.mark.parametrize("check,name", [(c, n) for c, names in NEEDED.items() for n in names])
+def test_every_rule_of_twentytwo_a5_is_necessary(check, name):
+    """Without any one rule the set fails a named course (split, deadlock, missed goal, or flat
+    velocity below 0.07) or an exhaustive verification (deadlock or split)."""
+    genome = parse_genome(A5_FILE.read_text(encoding="utf-8"))
+    smaller = replace(genome, rules=tuple(r for r in genome.rules if r.name != name))
+    rules = smaller.compile()
+    assert rules is not None and len(rules.rules) == 17
+    assert _fails(rules, check), f"{name} removed: {check} still passes"

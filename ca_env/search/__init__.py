@@ -74,7 +74,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--course",
         action="append",
         required=True,
-        help="SHAPE@TERRAIN[@rounds=R][@seeds=S][@scheduler=X][@goal=auto|X][@extent=1] (repeatable)",
+        help="SHAPE@TERRAIN[@rounds=R][@seeds=S][@scheduler=X][@goal=auto|X][@extent=1][@minvel=V] (repeatable)",
     )
     p.add_argument("--verify", action="append", default=[], help="SHAPE@TERRAIN[@SCHEDULER] (repeatable)")
     p.add_argument("--rounds", type=int, default=400, help="default rounds of a course")

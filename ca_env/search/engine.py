@@ -38,7 +38,8 @@ class Course:
 
     Success means: one piece, no deadlock, and (when ``goal`` is set) every module at
     ``x >= goal`` at the end; with ``extent`` the final bounding box must also be at most
-    ``W + 2`` wide and at least ``H - 1`` high (the robot regained its shape)."""
+    ``W + 2`` wide and at least ``H - 1`` high (the robot regained its shape); with ``minvel``
+    the mean velocity of its worlds must be at least that (a speed requirement)."""
 
     shape: str
     terrain: str = "flat"
@@ -48,11 +49,12 @@ class Course:
     goal: int | None = None
     extent: bool = False
     seed0: int = 0
+    minvel: float | None = None
 
     @classmethod
     def parse(cls, text: str, **defaults) -> Course:
         """``SHAPE@TERRAIN[@key=value...]``, keys rounds, seeds, scheduler, goal (``auto``: two
-        cells past the last change of ground height), extent (0/1), seed0."""
+        cells past the last change of ground height), extent (0/1), seed0, minvel."""
         parts = text.split("@")
         fields: dict = dict(defaults)
         fields["shape"] = parts[0]
@@ -67,6 +69,8 @@ class Course:
                 fields[key] = auto_goal(fields["terrain"]) if value == "auto" else int(value)
             elif key == "extent":
                 fields[key] = value not in ("0", "no", "")
+            elif key == "minvel":
+                fields[key] = float(value)
             else:
                 raise ValueError(f"unknown course key {key!r} in {text!r}")
         if fields.get("goal") == "auto":
@@ -127,6 +131,7 @@ class Weights:
     deadlock: float = 50.0
     goal: float = 20.0
     extent: float = 5.0
+    slow: float = 5.0  # a course whose mean velocity is below its ``minvel``
     violated: float = 200.0
     velocity: float = 1.0
 
@@ -177,6 +182,7 @@ def screen(rules: RuleSet, courses: Sequence[Course], weights: Weights) -> Evalu
             + weights.deadlock * deadlocks / n
             + weights.goal * missed / n
             + weights.extent * bad_extent / n
+            + (weights.slow if c.minvel is not None and vel < c.minvel else 0.0)
         )
         clean &= splits == deadlocks == missed == 0
         rows.append(
@@ -188,6 +194,7 @@ def screen(rules: RuleSet, courses: Sequence[Course], weights: Weights) -> Evalu
                 "missed_goal": missed,
                 "bad_extent": bad_extent,
                 "velocity": round(vel, 4),
+                "slow": c.minvel is not None and vel < c.minvel,
             }
         )
     cost -= weights.velocity * (float(np.mean(velocities)) if velocities else 0.0)
@@ -196,6 +203,8 @@ def screen(rules: RuleSet, courses: Sequence[Course], weights: Weights) -> Evalu
 
 def _course_name(c: Course) -> str:
     extra = f"@goal={c.goal}" if c.goal is not None else ""
+    extra += "@extent=1" if c.extent else ""
+    extra += f"@minvel={c.minvel}" if c.minvel is not None else ""
     return f"{c.shape}@{c.terrain}@{c.scheduler}@rounds={c.rounds}{extra}"
 
 
@@ -516,7 +525,10 @@ def _entry(step: int, outcome: str, genome: Genome, ev: Evaluation, accepted: bo
 def necessity(
     genome: Genome, courses: Sequence[Course], cases: Sequence[VerifyCase], max_states: int = 200_000
 ) -> dict[str, str]:
-    """For each rule: what fails without it (``"loader"``, a course, a verify case), or ``""``."""
+    """For each rule: what fails without it (``"loader"``, a course, a verify case), or ``""``.
+
+    A course fails on a split, a deadlock or a missed goal, and also on a bad final extent
+    (``extent``) or a mean velocity below ``minvel``, when the course asks for them."""
     out = {}
     for k, rule in enumerate(genome.rules):
         smaller = replace(genome, rules=genome.rules[:k] + genome.rules[k + 1 :])
@@ -525,7 +537,11 @@ def necessity(
             out[rule.name] = "loader"
             continue
         ev = screen(rules, courses, Weights())
-        bad = [r["course"] for r in ev.screen if r["splits"] + r["deadlocks"] + r["missed_goal"]]
+        bad = [
+            r["course"]
+            for r in ev.screen
+            if r["splits"] + r["deadlocks"] + r["missed_goal"] + r["bad_extent"] or r["slow"]
+        ]
         if not bad and cases:
             bad = [v["case"] for v in verify_cases(rules, cases, max_states) if v["violated"]]
         out[rule.name] = bad[0] if bad else ""

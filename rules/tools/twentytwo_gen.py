@@ -1,4 +1,8 @@
-"""Write rules/twentytwo.rules from a compact table (so candidates can be iterated quickly)."""
+"""Write rules/twentytwo.rules (17 rules) or rules/twentytwo_a5.rules (18: plus A5) from a compact table.
+
+.venv/bin/python rules/tools/twentytwo_gen.py                      # rules/twentytwo.rules
+.venv/bin/python rules/tools/twentytwo_gen.py --a5 rules/twentytwo_a5.rules
+"""
 
 from __future__ import annotations
 
@@ -12,8 +16,9 @@ HEADER = """\
 # sliding along or pivoting round INACTIVE modules. Invariant (tests/test_twentytwo.py checks it
 # rule by rule): the inactive modules stay one face-connected piece and every active module
 # touches an inactive one by a face, so the robot cannot split under any sequential scheduler.
-# 5 activation rules, 12 moving rules for active modules, 5 inactivation rules; no two rules can match one
-# neighbourhood (exclusive, checked by the loader), so the order of the rules does not matter.
+# 17 rules, not the paper's 22: 4 activation rules, 8 moving rules for active modules, 5 inactivation
+# rules (rules/README.md says why); no two rules can match one neighbourhood (exclusive, checked by
+# the loader), so the order of the rules does not matter.
 name: twentytwo
 states: inactive=I active=A
 initial: inactive
@@ -179,9 +184,46 @@ GROUPS = [
 ]
 
 
-def main(path: str) -> None:
-    Path(path).write_text(render(GROUPS), encoding="utf-8")
+A5_HEADER = """\
+# twentytwo_a5.rules: rules/twentytwo.rules plus one activation rule, A5 (a cap held only from the
+# west wakes up), read off the end state of the deadlock of
+#   ca-env simulate --rules twentytwo --shape 4x3 --terrain wall:x=6,h=6,w=2 --rounds 400 --seed 716
+# (a module hanging east of the top of a tower that no rule of twentytwo could wake). A5 keeps the
+# set's invariant (it wakes a leaf of the inactive structure with no active module near), so the
+# all-neighbourhood proof of tests/test_twentytwo.py holds for it too. 18 rules: 5 activation /
+# 8 moving / 5 inactivation, not the paper's 5/12/5; every one is necessary (tests/test_twentytwo.py).
+# Generated: .venv/bin/python rules/tools/twentytwo_gen.py --a5 rules/twentytwo_a5.rules
+name: twentytwo_a5
+states: inactive=I active=A
+initial: inactive
+exclusive: yes
+"""
+
+A5 = (
+    "A5",
+    f"{INACT}, set active",
+    {"W": "I", "N": ".", "E": "n", "S": "n"},
+    "a",
+    "a cap held only from the west wakes up",
+)
+
+
+def a5_groups() -> list[tuple[str, list[tuple[str, str, dict[str, str], str, str]]]]:
+    """GROUPS with A5 appended to the activation rules."""
+    (act_title, act), *rest = GROUPS
+    title = act_title.replace("activation (4)", "activation (5)")
+    return [(title, [*act, A5]), *rest]
+
+
+def main(argv: list[str]) -> None:
+    a5 = "--a5" in argv
+    paths = [a for a in argv if a != "--a5"]
+    path = paths[0] if paths else ("rules/twentytwo_a5.rules" if a5 else "rules/twentytwo.rules")
+    text = render(a5_groups()) if a5 else render(GROUPS)
+    if a5:
+        text = A5_HEADER + text[len(HEADER) :]
+    Path(path).write_text(text, encoding="utf-8")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1] if len(sys.argv) > 1 else "rules/twentytwo.rules")
+    main(sys.argv[1:])
