@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import random
-from pathlib import Path
 
 from ca_env.cli import main
 from ca_env.rulelang import load_rules
@@ -121,22 +120,19 @@ def test_cli_search_writes_a_loadable_rule_file(tmp_path, capsys) -> None:
     assert "best_cost" in summary
 
 
-RULES = Path(__file__).resolve().parents[1] / "rules"
-
-
-def test_twentytwo_a5_repairs_the_seed_716_deadlock() -> None:
-    """`ca-env simulate --rules twentytwo --shape 4x3 --terrain wall:x=6,h=6,w=2 --seed 716`
-    deadlocks at round 76; the set with A5 does not, and 3x2 over a wall of height 3 is
-    verified deadlock-free where twentytwo is not."""
+def test_a5_repairs_the_seed_716_deadlock() -> None:
+    """`ca-env simulate --rules twentytwo_without_a5 --shape 4x3 --terrain wall:x=6,h=6,w=2
+    --seed 716` deadlocks at round 76; twentytwo (the same set plus A5) does not, and 3x2 over a
+    wall of height 3 is verified deadlock-free where the set without A5 is not."""
     from ca_env.core.simulator import Simulator
     from ca_env.verify import verify
 
-    for name, dead in (("twentytwo", 76), (str(RULES / "twentytwo_a5.rules"), None)):
+    for name, dead in (("twentytwo_without_a5", 76), ("twentytwo", None)):
         sim = Simulator(load_rules(name), shape="4x3", terrain="wall:x=6,h=6,w=2", seed=716)
         sim.run(400)
         assert sim.summary().deadlock_round == dead
-    base = verify("twentytwo", "3x2", "wall:x=4,h=3,w=1", max_states=100_000)
-    a5 = verify(str(RULES / "twentytwo_a5.rules"), "3x2", "wall:x=4,h=3,w=1", max_states=100_000)
+    base = verify("twentytwo_without_a5", "3x2", "wall:x=4,h=3,w=1", max_states=100_000)
+    a5 = verify("twentytwo", "3x2", "wall:x=4,h=3,w=1", max_states=100_000)
     assert base.verdicts["deadlock_free"] == "violated"
     assert a5.all_hold
 

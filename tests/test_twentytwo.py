@@ -51,7 +51,7 @@ def test_counts_and_reach():
         else:
             kinds["rest"] += 1
         assert r.comment, f"rule {r.name} has no comment"
-    assert kinds == {"act": 4, "move": 8, "rest": 5}
+    assert kinds == {"act": 5, "move": 8, "rest": 5}
 
 
 def test_invariant_every_neighbourhood():
@@ -140,10 +140,10 @@ def test_async_does_not_split():
     assert (done > 0).sum() >= 4  # most pass; some deadlock at the wall under async (reported)
 
 
-# -- every rule of twentytwo_a5 is necessary ------------------------------------------------------
+# -- every rule of twentytwo is necessary -----------------------------------------------------------
 
-A5_FILE = Path(__file__).resolve().parent.parent / "rules" / "twentytwo_a5.rules"
-FLAT = "10x5@flat@rounds=600@seeds=8@minvel=0.07"  # twentytwo_a5: 0.0734
+TWENTYTWO_FILE = Path(__file__).resolve().parent.parent / "rules" / "twentytwo.rules"
+FLAT = "10x5@flat@rounds=600@seeds=8@minvel=0.07"  # twentytwo: 0.0734
 WALL = "4x3@wall:x=6,h=6,w=2@rounds=440@seeds=64@goal=auto"
 # the rule each check needs; "verify:" checks are exhaustive (deadlock freedom and safety)
 NEEDED = {
@@ -164,18 +164,18 @@ def _fails(rules, check: str) -> bool:
     return bool(row["splits"] + row["deadlocks"] + row["missed_goal"] or row["slow"])
 
 
-def test_twentytwo_a5_passes_the_checks_that_show_its_rules_necessary():
-    rules = load_rules(str(A5_FILE))
+def test_twentytwo_passes_the_checks_that_show_its_rules_necessary():
+    rules = load_rules("twentytwo")
     assert sorted(r for names in NEEDED.values() for r in names) == sorted(rules.rule_names)
     for check in NEEDED:
         assert not _fails(rules, check), check
 
 
 @pytest.mark.parametrize("check,name", [(c, n) for c, names in NEEDED.items() for n in names])
-def test_every_rule_of_twentytwo_a5_is_necessary(check, name):
+def test_every_rule_of_twentytwo_is_necessary(check, name):
     """Without any one rule the set fails a named course (split, deadlock, missed goal, or flat
     velocity below 0.07) or an exhaustive verification (deadlock or split)."""
-    genome = parse_genome(A5_FILE.read_text(encoding="utf-8"))
+    genome = parse_genome(TWENTYTWO_FILE.read_text(encoding="utf-8"))
     smaller = replace(genome, rules=tuple(r for r in genome.rules if r.name != name))
     rules = smaller.compile()
     assert rules is not None and len(rules.rules) == 17

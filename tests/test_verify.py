@@ -301,12 +301,27 @@ def test_cli_user_errors(capsys, argv, message):
 # -- the 22-rule set (rules/twentytwo.rules) ----------------------------------------------------
 
 
-@pytest.mark.parametrize("scheduler", ["round-robin", "async"])
 @pytest.mark.parametrize("shape", ["3x2", "4x2", "3x3"])
-def test_twentytwo_on_flat_ground_holds_under_both_schedulers(shape, scheduler):
-    result = verify("twentytwo", shape, "flat", scheduler)
+def test_twentytwo_on_flat_ground_holds_under_round_robin(shape):
+    result = verify("twentytwo", shape, "flat", "round-robin")
     assert result.complete and result.exact
     assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
+
+
+@pytest.mark.parametrize("shape", ["3x2", "4x2", "3x3"])
+def test_twentytwo_on_flat_ground_under_async_only_an_unfair_toggle_stops_progress(shape):
+    """Every interleaving includes one module resting (R1) and waking (A5) in place for ever
+    while no other module is picked: progress fails only by that unfair cycle, which random
+    round-robin rules out; the set without A5 holds all three."""
+    result = verify("twentytwo", shape, "flat", "async")
+    assert result.complete and result.exact
+    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
+    trace = result.traces["progress"]
+    cycle = trace.steps[trace.cycle_start :]
+    assert {s.move for s in cycle} == {"stay"} and len({s.module for s in cycle}) == 1
+    assert {s.rule for s in cycle} == {"R1", "A5"}
+    without = verify("twentytwo_without_a5", shape, "flat", "async")
+    assert without.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
 
 
 def test_twentytwo_crosses_a_wall_of_the_robots_height_under_round_robin():
@@ -315,8 +330,9 @@ def test_twentytwo_crosses_a_wall_of_the_robots_height_under_round_robin():
     assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
 
 
-def test_twentytwo_deadlocks_in_one_piece_behind_a_wall_one_taller():
-    result = verify("twentytwo", "3x2", "wall:x=4,h=3,w=1", "round-robin")
+def test_twentytwo_without_a5_deadlocks_in_one_piece_behind_a_wall_one_taller():
+    """The 17-rule set shipped before A5 (tests/test_search.py: twentytwo holds here)."""
+    result = verify("twentytwo_without_a5", "3x2", "wall:x=4,h=3,w=1", "round-robin")
     assert result.verdicts["safety"] == HOLDS
     assert result.verdicts["deadlock_free"] == VIOLATED
     final = result.traces["deadlock_free"].steps[-1].positions

@@ -56,7 +56,7 @@ from ca_env.rulelang.compile import compile_tables
 from ca_env.rulelang.errors import RuleFileError
 
 #: Names of the rule sets shipped in ``rules/``.
-BUILTIN_RULE_SETS = ("five", "eight", "twentytwo", "eight_rulesmd")
+BUILTIN_RULE_SETS = ("five", "eight", "twentytwo", "eight_rulesmd", "twentytwo_without_a5")
 _RESERVED = set("?.O#nX@")
 
 
@@ -169,8 +169,9 @@ _KEY_LINE = re.compile(r"^(?P<key>[a-z_]+)\s*:\s*(?P<value>[^#]*?)\s*(#.*)?$")
 
 
 def load_rules(name_or_path: str | Path | RuleSet) -> RuleSet:
-    """Load a shipped rule set by name (``five``, ``eight``, ``twentytwo``, ``eight_rulesmd``) or a file path
-    (a RuleSet passes through, so callers may take either)."""
+    """Load a shipped rule set by name (``five``, ``eight``, ``twentytwo``; for the record
+    ``eight_rulesmd`` and ``twentytwo_without_a5``) or a file path (a RuleSet passes through, so
+    callers may take either)."""
     if isinstance(name_or_path, RuleSet):
         return name_or_path
     text_name = str(name_or_path)

@@ -1,7 +1,7 @@
 """Print the runs tables of a 22-rule-style set: deadlocks and splits over many seeds on the wall
 cases of issue 16, shape regained after walls, steps and plateaus, and flat 10x5 velocity.
 
-    .venv/bin/python rules/tools/runs_table.py --rules eighteen --seeds 10000
+    .venv/bin/python rules/tools/runs_table.py --rules twentytwo,twentytwo_without_a5 --seeds 10000 --shape-seeds 100
 
 Every row is one batched ``Simulator`` (worlds 0..S-1 of ``Simulator(..., batch=S, seed=0)``),
 round-robin. Shape regained: the final bounding box is at most W+2 wide and at least H-1 high

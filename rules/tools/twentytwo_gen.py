@@ -1,7 +1,8 @@
-"""Write rules/twentytwo.rules (17 rules) or rules/twentytwo_a5.rules (18: plus A5) from a compact table.
+"""Write rules/twentytwo.rules (18 rules) or, for the record, the 17-rule set it grew from
+(rules/twentytwo_without_a5.rules: no activation rule A5) from a compact table.
 
-.venv/bin/python rules/tools/twentytwo_gen.py                      # rules/twentytwo.rules
-.venv/bin/python rules/tools/twentytwo_gen.py --a5 rules/twentytwo_a5.rules
+.venv/bin/python rules/tools/twentytwo_gen.py                  # rules/twentytwo.rules
+.venv/bin/python rules/tools/twentytwo_gen.py --without-a5     # rules/twentytwo_without_a5.rules
 """
 
 from __future__ import annotations
@@ -10,15 +11,18 @@ import sys
 from pathlib import Path
 
 HEADER = """\
-# twentytwo.rules: a 22-rule set after the paper's third rule set (Tomita's), designed anew.
+# twentytwo.rules: the role of the paper's 22-rule set (Tomita's), designed anew; 18 rules.
 # 3x3 Moore neighbourhood only, one state bit: inactive modules (I) are the structure and never
 # move; active modules (A) are in transit and walk clockwise round the inactive structure, always
 # sliding along or pivoting round INACTIVE modules. Invariant (tests/test_twentytwo.py checks it
 # rule by rule): the inactive modules stay one face-connected piece and every active module
 # touches an inactive one by a face, so the robot cannot split under any sequential scheduler.
-# 17 rules, not the paper's 22: 4 activation rules, 8 moving rules for active modules, 5 inactivation
-# rules (rules/README.md says why); no two rules can match one neighbourhood (exclusive, checked by
-# the loader), so the order of the rules does not matter.
+# 18 rules, not the paper's 22: 5 activation, 8 moving, 5 inactivation; every one is necessary
+# (tests/test_twentytwo.py), and rules/README.md gives the search's evidence of what 5/12/5 would
+# cost. A5 (a cap held only from the west wakes up) was read off the end state of the deadlock of
+#   ca-env simulate --rules twentytwo_without_a5 --shape 4x3 --terrain wall:x=6,h=6,w=2 --rounds 400 --seed 716
+# No two rules can match one neighbourhood (exclusive, checked by the loader), so the order of
+# the rules does not matter. Generated: .venv/bin/python rules/tools/twentytwo_gen.py
 name: twentytwo
 states: inactive=I active=A
 initial: inactive
@@ -184,16 +188,13 @@ GROUPS = [
 ]
 
 
-A5_HEADER = """\
-# twentytwo_a5.rules: rules/twentytwo.rules plus one activation rule, A5 (a cap held only from the
-# west wakes up), read off the end state of the deadlock of
-#   ca-env simulate --rules twentytwo --shape 4x3 --terrain wall:x=6,h=6,w=2 --rounds 400 --seed 716
-# (a module hanging east of the top of a tower that no rule of twentytwo could wake). A5 keeps the
-# set's invariant (it wakes a leaf of the inactive structure with no active module near), so the
-# all-neighbourhood proof of tests/test_twentytwo.py holds for it too. 18 rules: 5 activation /
-# 8 moving / 5 inactivation, not the paper's 5/12/5; every one is necessary (tests/test_twentytwo.py).
-# Generated: .venv/bin/python rules/tools/twentytwo_gen.py --a5 rules/twentytwo_a5.rules
-name: twentytwo_a5
+WITHOUT_A5_HEADER = """\
+# twentytwo_without_a5.rules: rules/twentytwo.rules without its activation rule A5: the 17-rule
+# set (4 activation / 8 moving / 5 inactivation) shipped as `twentytwo` until A5 was found. Kept
+# for the record: it deadlocks in 6 of the 20 verified wall/step cases (rules/README.md), e.g.
+#   ca-env simulate --rules twentytwo_without_a5 --shape 4x3 --terrain wall:x=6,h=6,w=2 --rounds 400 --seed 716
+# stops at round 76. Generated: .venv/bin/python rules/tools/twentytwo_gen.py --without-a5
+name: twentytwo_without_a5
 states: inactive=I active=A
 initial: inactive
 exclusive: yes
@@ -216,12 +217,12 @@ def a5_groups() -> list[tuple[str, list[tuple[str, str, dict[str, str], str, str
 
 
 def main(argv: list[str]) -> None:
-    a5 = "--a5" in argv
-    paths = [a for a in argv if a != "--a5"]
-    path = paths[0] if paths else ("rules/twentytwo_a5.rules" if a5 else "rules/twentytwo.rules")
-    text = render(a5_groups()) if a5 else render(GROUPS)
-    if a5:
-        text = A5_HEADER + text[len(HEADER) :]
+    without = "--without-a5" in argv
+    paths = [a for a in argv if a != "--without-a5"]
+    path = paths[0] if paths else ("rules/twentytwo_without_a5.rules" if without else "rules/twentytwo.rules")
+    text = render(GROUPS) if without else render(a5_groups())
+    if without:
+        text = WITHOUT_A5_HEADER + text[len(HEADER) :]
     Path(path).write_text(text, encoding="utf-8")
 
 

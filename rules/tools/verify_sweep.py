@@ -1,7 +1,7 @@
 """Print a markdown table of exhaustive verifications of rule sets over a family of obstacles.
 
     .venv/bin/python rules/tools/verify_sweep.py --rules eight,eight_rulesmd --family low
-    .venv/bin/python rules/tools/verify_sweep.py --rules twentytwo,rules/twentytwo_a5.rules --family high
+    .venv/bin/python rules/tools/verify_sweep.py --rules twentytwo,twentytwo_without_a5 --family high
 
 ``low``: 3x2, 4x2, 3x3, 4x3 over pits 1-3 wide, bumps 1-2 wide and steps, of every height or
 depth 1..H-1 (the 8-rule set's claim). ``high``: 3x2, 4x2, 3x3 over walls 1 wide and steps of
@@ -13,6 +13,9 @@ from __future__ import annotations
 import argparse
 
 from ca_env.verify import verify
+
+#: the sweep's bound per case (``ca-env verify`` takes the same as ``--max-states``)
+DEFAULT_MAX_STATES = 5_000_000
 
 
 def cases(family: str):
@@ -42,17 +45,18 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rules", required=True, help="comma-separated names or paths")
     p.add_argument("--family", choices=("low", "high"), required=True)
-    p.add_argument("--max-states", type=int, default=5_000_000)
+    p.add_argument("--max-states", type=int, default=DEFAULT_MAX_STATES)
     args = p.parse_args()
-    print("| rules | shape | terrain | states | complete | safety | deadlock-free | progress |")
-    print("|---|---|---|---:|---|---|---|---|")
+    print("| rules | shape | terrain | states | complete | safety | deadlock-free | progress | command |")
+    print("|---|---|---|---:|---|---|---|---|---|")
     for name in args.rules.split(","):
         for shape, terrain in cases(args.family):
             r = verify(name, shape, terrain, "round-robin", max_states=args.max_states)
             v = r.verdicts
+            command = f"ca-env verify --rules {name} --shape {shape} --terrain {terrain} --max-states {args.max_states}"
             print(
                 f"| {r.rules} | {shape} | {terrain} | {r.states} | {'yes' if r.complete else 'no'} "
-                f"| {v['safety']} | {v['deadlock_free']} | {v['progress']} |",
+                f"| {v['safety']} | {v['deadlock_free']} | {v['progress']} | `{command}` |",
                 flush=True,
             )
 
