@@ -405,3 +405,59 @@ def test_cli_huge_shape_is_a_one_line_error(capsys):
     assert main(["verify", "--shape", "1000x1000", "--max-states", "10"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("ca-env: error:") and "too large" in err and err.count("\n") == 1
+
+
+# -- the compiled search's compact edges and the memory bound ------------------------------------
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_csr_cycle_search_with_packed_weights_equals_the_edge_list_one(seed):
+    """Weights packed above an exact bit (``w << 1 | exact``), edges grouped by source."""
+    from ca_env.verify.graph import find_non_progress_cycle_csr
+
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(2, 9))
+    m = int(rng.integers(1, 4 * n))
+    src = np.sort(rng.integers(0, n, m))
+    dst = rng.integers(0, n, m)
+    w = rng.integers(-1, 2, m) if seed % 2 else rng.integers(0, 2, m)
+    depth = rng.integers(0, 3, n)
+    packed = ((w << 1) | rng.integers(0, 2, m)).astype(np.int8)
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+    assert find_non_progress_cycle_csr(n, indptr, dst.astype(np.int32), packed, 1, depth) == (
+        find_non_progress_cycle(n, src, dst, w, depth)
+    )
+
+
+@pytest.mark.parametrize("limit", [None, 50, 777])
+def test_compiled_edge_columns_read_like_arrays(limit):
+    explorer = Explorer(
+        load_rules("twentytwo"), parse_shape("3x2"), parse_terrain("wall:x=4,h=3,w=1"), "async"
+    )
+    fast, ref = explorer.explore(limit), explorer.explore(limit, reference=True)
+    for name in ("edge_src", "edge_dx", "edge_exact"):
+        col, want = getattr(fast, name), np.asarray(getattr(ref, name))
+        assert len(col) == len(want)
+        assert np.array_equal(np.asarray(col), want), name
+        assert [col[i] for i in (0, len(want) // 2, -1)] == [int(want[i]) for i in (0, len(want) // 2, -1)]
+        assert np.array_equal(col[3:40:3], want[3:40:3])
+        assert np.array_equal(col[[5, 1, 5]], want[[5, 1, 5]])
+    assert np.array_equal(
+        np.diff(fast.edge_indptr), np.bincount(np.asarray(ref.edge_src), minlength=fast.num_states)
+    )
+    assert fast.all_exact == bool(np.asarray(ref.edge_exact).all())
+    if limit is None:
+        assert fast.all_exact is False  # this row has over-approximated edges
+
+
+def test_default_bound_follows_the_memory_bound(monkeypatch):
+    from ca_env.verify import default_max_states
+    from ca_env.verify.explore import _BYTES_PER_STATE_BUDGET
+
+    monkeypatch.setenv("CA_ENV_MAX_BYTES", "4G")
+    assert default_max_states() == 4 * 1024**3 // _BYTES_PER_STATE_BUDGET
+    monkeypatch.setenv("CA_ENV_MAX_BYTES", "1M")
+    assert default_max_states() == 1_000_000  # the floor
+    monkeypatch.setenv("CA_ENV_MAX_BYTES", "1T")
+    assert default_max_states() == 50_000_000  # the ceiling

@@ -21,12 +21,18 @@ from typing import Any
 
 import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE
 from ca_env.verify.exploration import Exploration
 
 # Status codes of one chunk of the search.
 _DONE, _GROW, _BOUND, _PAUSE = 0, 1, 2, 3
+#: States whose successors are generated (and their table slots prefetched) before lookups.
+_BATCH = 16
 
 # Indices into the integer parameter vector handed to the kernel.
 (
@@ -48,7 +54,8 @@ _DONE, _GROW, _BOUND, _PAUSE = 0, 1, 2, 3
     P_PER_WORD,
     P_LIMIT,
     P_SIZE,
-) = range(18)
+    P_PREFETCH,
+) = range(19)
 
 _U1 = np.uint64(1)
 _HASH_C1 = np.uint64(0xFF51AFD7ED558CCD)
@@ -72,14 +79,13 @@ def _hash_row(row, w):
     return h
 
 
-@nb.njit(cache=True)
-def _find(states, table, row, w):
-    """(index of the state equal to row or -1, slot where it is or would go).
+@nb.njit(cache=True, inline="always")
+def _find(states, table, row, w, h):
+    """(index of the state equal to row or -1, slot where it is or would go); h its hash.
 
     A slot holds ``fingerprint << 32 | index`` (-1 when empty): the row itself, a cache miss
     away, is only read when the fingerprint (high hash bits) matches.
     """
-    h = _hash_row(row, w)
     mask = np.uint64(table.shape[0] - 1)
     fp = np.int64(h >> np.uint64(33))
     slot = np.int64(h & mask)
@@ -99,9 +105,23 @@ def _find(states, table, row, w):
         slot = (slot + 1) & (table.shape[0] - 1)
 
 
-@nb.njit(cache=True, inline="always")
-def _entry(row, w, idx):
-    return (np.int64(_hash_row(row, w) >> np.uint64(33)) << 32) | idx
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """A hint to fetch ``arr[idx]`` (its cache line) ahead of use: ``llvm.prefetch``, no effect
+    on results."""
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])  # read, keep, data
+        return context.get_dummy_value()
+
+    return types.void(arr, types.intp), codegen
 
 
 @nb.njit(cache=True)
@@ -123,7 +143,7 @@ def _rehash(states, n_states, size):
 def bfs_depths(parent):
     """BFS depth of every state (a parent always has a smaller index than its child)."""
     n = parent.shape[0]
-    depth = np.zeros(n, np.int64)
+    depth = np.zeros(n, np.int32)
     for i in range(1, n):
         depth[i] = depth[parent[i]] + 1
     return depth
@@ -286,10 +306,9 @@ def _search(
     via_rule,
     via_exact,
     flags,
-    edge_src,
+    edge_start,
     edge_dst,
-    edge_dx,
-    edge_exact,
+    edge_info,
     test_start,
     test_off,
     test_mask,
@@ -301,8 +320,15 @@ def _search(
 ):
     """Expand states from ctr[2] in index order (split states are skipped) until done or paused.
 
-    ctr: [n_states, n_edges, head, expanded, stamp]. flags: bit 0 split, bit 1 deadlock.
-    Returns _DONE, _GROW (arrays too small for one more expansion), _BOUND or _PAUSE.
+    ctr: [n_states, n_edges, head, expanded, stamp, inexact edges]. flags: bit 0 split, bit 1
+    deadlock. edge_start[u]: index of u's first edge (edges are grouped by source in BFS order);
+    edge_info: ``dx << 1 | exact``. Returns _DONE, _GROW (arrays too small for one more batch),
+    _BOUND or _PAUSE.
+
+    States are expanded a batch at a time: the successors of up to _BATCH states are generated
+    with their hashes, their table slots (and the rows the fingerprints point at) are prefetched,
+    and then they are looked up and inserted one by one in the original order, so the numbering
+    is exactly that of expanding one state at a time.
     """
     n = prm[P_N]
     w = prm[P_W]
@@ -314,165 +340,218 @@ def _search(
     cs = prm[P_STATE_BITS] + pb  # where the cell sits in a field
     smask = (1 << prm[P_STATE_BITS]) - 1
     limit = prm[P_LIMIT]
+    prefetch = prm[P_PREFETCH] != 0
     n_rules = rule_off.shape[0]
     max_new = 3 * n
+    bmax = _BATCH * max_new
     fld = np.empty(n, np.int64)
     cells = np.empty(n, np.int64)
     sts = np.empty(n, np.int64)
     nf = np.empty(n, np.int64)
     fire = np.empty(n, np.int64)
     cols = np.empty(n, np.int64)
-    row = np.empty(w, np.uint64)
     grid = np.empty(fbits, np.uint8)
+    grid_base = -1
     seen = np.zeros(fbits, np.int64)
     stack = np.empty(n + 1, np.int64)
+    # the batch: successor rows, hashes, acting cell, rule (-1 idle), exact, split, dx
+    b_rows = np.empty((bmax, w), np.uint64)
+    b_hash = np.empty(bmax, np.uint64)
+    b_cell = np.empty(bmax, np.int64)
+    b_rule = np.empty(bmax, np.int64)
+    b_exact = np.empty(bmax, np.int64)
+    b_split = np.empty(bmax, np.int64)
+    b_dx = np.empty(bmax, np.int64)
+    b_count = np.empty(_BATCH + 1, np.int64)  # successors of the batch's states: b_count[j]..[j+1]
+    b_dead = np.empty(_BATCH, np.int64)  # 1: a round in which no rule fires (no successors)
+    tmask = np.uint64(table.shape[0] - 1)
+    per = prm[P_PER_WORD]
+    fbw = prm[P_FBW]
+    proc_bits = np.zeros(w, np.uint64)  # the processed bits of every field, per word
+    if rr:
+        for i in range(n):
+            proc_bits[i // per] |= _U1 << np.uint64((i % per) * fbw)
     stamp = ctr[4]
     done_budget = 0
     ring = np.array([fw, fw + 1, 1, 1 - fw, -fw, -fw - 1, -1, fw - 1], np.int64)  # N NE E SE S SW W NW
     while ctr[2] < ctr[0]:
-        u = ctr[2]
-        if flags[u] & 1:
-            ctr[2] += 1
-            continue
         if (
-            ctr[0] + max_new > states.shape[0]
-            or ctr[1] + max_new > edge_dst.shape[0]
-            or 2 * (ctr[0] + max_new) > table.shape[0]
+            min(ctr[0] + bmax, limit) > states.shape[0]
+            or ctr[1] + bmax > edge_dst.shape[0]
+            or 2 * (ctr[0] + bmax) > table.shape[0]
         ):
             ctr[4] = stamp
             return _GROW
         if done_budget >= budget:
             ctr[4] = stamp
             return _PAUSE
-        done_budget += 1
-        ctr[3] += 1
-        code = _decode(states[u], fld, prm)
-        fx0 = _fx0_of_code(code, prm)
-        b = 0
-        if not prm[P_INVARIANT]:
-            b = min(max(fx0 - prm[P_FX_LO], 0), prm[P_N_FX] - 1)
-        grid[:] = bases[b]
-        min1 = fbits  # smallest module column, how many modules have it, next smallest column
-        cnt1 = 0
-        min2 = fbits
-        n_proc = 0
-        for i in range(n):
-            c = fld[i] >> cs
-            cells[i] = c
-            sts[i] = (fld[i] >> pb) & smask
-            n_proc += fld[i] & pb
-            grid[c] = MODULE + sts[i]
-            col = c % fw
-            cols[i] = col
-            if col < min1:
-                min2 = min1
-                min1 = col
-                cnt1 = 1
-            elif col == min1:
-                cnt1 += 1
-            elif col < min2:
-                min2 = col
-        matched = False
-        for i in range(n):
-            fire[i] = -1
-            c = cells[i]
-            for k in range(n_rules):
-                ok = True
-                for j in range(test_start[k], test_start[k + 1]):
-                    q = c + test_off[j]
-                    if q < 0 or q >= fbits or not ((test_mask[j] >> np.uint64(grid[q])) & _U1):
-                        ok = False
+        # -- generate the successors of the next (up to) _BATCH unsplit states ---------------
+        nb_ = 0
+        ns_ = 0
+        u = ctr[2]
+        while nb_ < _BATCH and u < ctr[0]:
+            if flags[u] & 1:
+                u += 1
+                continue
+            cur = u
+            b_count[nb_] = ns_
+            b_dead[nb_] = 0
+            code = _decode(states[cur], fld, prm)
+            fx0 = _fx0_of_code(code, prm)
+            b = 0
+            if not prm[P_INVARIANT]:
+                b = min(max(fx0 - prm[P_FX_LO], 0), prm[P_N_FX] - 1)
+            if b != grid_base:  # the grid holds bases[grid_base] outside the modules' cells
+                grid[:] = bases[b]
+                grid_base = b
+            min1 = fbits  # smallest module column, how many modules have it, next smallest column
+            cnt1 = 0
+            min2 = fbits
+            n_proc = 0
+            for i in range(n):
+                c = fld[i] >> cs
+                cells[i] = c
+                sts[i] = (fld[i] >> pb) & smask
+                n_proc += fld[i] & pb
+                grid[c] = MODULE + sts[i]
+                col = c % fw
+                cols[i] = col
+                if col < min1:
+                    min2 = min1
+                    min1 = col
+                    cnt1 = 1
+                elif col == min1:
+                    cnt1 += 1
+                elif col < min2:
+                    min2 = col
+            matched = False
+            for i in range(n):
+                fire[i] = -1
+                if fld[i] & pb:
+                    continue  # processed: it cannot act before the round ends
+                c = cells[i]
+                for k in range(n_rules):
+                    ok = True
+                    for j in range(test_start[k], test_start[k + 1]):
+                        q = c + test_off[j]
+                        if q < 0 or q >= fbits or not ((test_mask[j] >> np.uint64(grid[q])) & _U1):
+                            ok = False
+                            break
+                    if ok:
+                        fire[i] = k
+                        matched = True
                         break
-                if ok:
-                    fire[i] = k
-                    matched = True
-                    break
-        if rr and n_proc == 0 and not matched:
-            flags[u] |= 2  # a whole round in which no rule fires
-            ctr[2] += 1
-            continue
-        any_succ = False
-        for k in range(n_rules):
-            moves = rule_moves[k] != 0
-            for i in range(n):
-                if fire[i] != k or (fld[i] & pb):
-                    continue
-                dest = cells[i] + rule_off[k]
-                for m in range(n):
-                    nf[m] = fld[m]
-                st_new = sts[i] if rule_set[k] < 0 else rule_set[k]
-                nf[i] = (dest << cs) | (st_new << pb) | pb
-                if rr and n_proc + 1 == n:
-                    for m in range(n):
-                        nf[m] &= ~1  # the round is over
-                split = False
-                shift = 0
-                if moves:
+            nb_ += 1
+            u += 1
+            if rr and n_proc == 0 and not matched:
+                b_dead[nb_ - 1] = 1  # a whole round in which no rule fires
+                for i in range(n):
                     grid[cells[i]] = bases[b, cells[i]]
-                    grid[dest] = MODULE
-                    if not _locally_connected(grid, cells[i], dest, ring, fbits):
-                        stamp += 1
-                        split = not _connected(grid, dest, n, fw, fbits, seen, stamp, stack)
-                    grid[dest] = bases[b, dest]
-                    grid[cells[i]] = MODULE + sts[i]
-                    mincol = min2 if (cols[i] == min1 and cnt1 == 1) else min1
-                    mincol = min(mincol, cols[i] + rule_dx[k])
-                    shift = mincol - pad
-                    # keep the modules sorted by cell: move entry i to its place
-                    j = i
-                    while j > 0 and nf[j - 1] > nf[j]:
-                        nf[j - 1], nf[j] = nf[j], nf[j - 1]
-                        j -= 1
-                    while j < n - 1 and nf[j + 1] < nf[j]:
-                        nf[j + 1], nf[j] = nf[j], nf[j + 1]
-                        j += 1
-                    if shift != 0:
-                        delta = shift << cs
-                        for m in range(n):
-                            nf[m] -= delta
-                new_code = _offset_code(fx0 + shift, prm)
-                n_emit = 1
-                exact = 1
-                if code == 1 and new_code != 1:
-                    n_emit = 2  # see Explorer.successors: both successors, marked inexact
-                    exact = 0
-                for e in range(n_emit):
-                    _encode(nf, new_code if e == 0 else 1, row, prm)
-                    any_succ = True
-                    v, slot = _find(states, table, row, w)
-                    if v < 0:
-                        if ctr[0] >= limit:
-                            ctr[4] = stamp
-                            return _BOUND
-                        v = ctr[0]
-                        ctr[0] += 1
-                        for t in range(w):
-                            states[v, t] = row[t]
-                        table[slot] = _entry(row, w, v)
-                        parent[v] = u
-                        via_cell[v] = cells[i]
-                        via_rule[v] = k
-                        via_exact[v] = exact
-                        flags[v] = 1 if split else 0
-                    ed = ctr[1]
-                    edge_src[ed] = u
-                    edge_dst[ed] = v
-                    edge_dx[ed] = rule_dx[k]
-                    edge_exact[ed] = exact
-                    ctr[1] += 1
-        if rr:
-            for i in range(n):
-                if (fld[i] & 1) or fire[i] >= 0:
-                    continue
-                for m in range(n):
-                    nf[m] = fld[m]
-                nf[i] |= 1
-                if n_proc + 1 == n:
+                continue
+            for k in range(n_rules):
+                moves = rule_moves[k] != 0
+                for i in range(n):
+                    if fire[i] != k:
+                        continue
+                    dest = cells[i] + rule_off[k]
                     for m in range(n):
-                        nf[m] &= ~1
-                _encode(nf, code, row, prm)
-                any_succ = True
-                v, slot = _find(states, table, row, w)
+                        nf[m] = fld[m]
+                    st_new = sts[i] if rule_set[k] < 0 else rule_set[k]
+                    nf[i] = (dest << cs) | (st_new << pb) | pb
+                    if rr and n_proc + 1 == n:
+                        for m in range(n):
+                            nf[m] &= ~1  # the round is over
+                    split = False
+                    shift = 0
+                    if moves:
+                        grid[cells[i]] = bases[b, cells[i]]
+                        grid[dest] = MODULE
+                        if not _locally_connected(grid, cells[i], dest, ring, fbits):
+                            stamp += 1
+                            split = not _connected(grid, dest, n, fw, fbits, seen, stamp, stack)
+                        grid[dest] = bases[b, dest]
+                        grid[cells[i]] = MODULE + sts[i]
+                        mincol = min2 if (cols[i] == min1 and cnt1 == 1) else min1
+                        mincol = min(mincol, cols[i] + rule_dx[k])
+                        shift = mincol - pad
+                        # keep the modules sorted by cell: move entry i to its place
+                        j = i
+                        while j > 0 and nf[j - 1] > nf[j]:
+                            nf[j - 1], nf[j] = nf[j], nf[j - 1]
+                            j -= 1
+                        while j < n - 1 and nf[j + 1] < nf[j]:
+                            nf[j + 1], nf[j] = nf[j], nf[j + 1]
+                            j += 1
+                        if shift != 0:
+                            delta = shift << cs
+                            for m in range(n):
+                                nf[m] -= delta
+                    new_code = _offset_code(fx0 + shift, prm)
+                    n_emit = 1
+                    exact = 1
+                    if code == 1 and new_code != 1:
+                        n_emit = 2  # see Explorer.successors: both successors, marked inexact
+                        exact = 0
+                    for e in range(n_emit):
+                        _encode(nf, new_code if e == 0 else 1, b_rows[ns_], prm)
+                        b_cell[ns_] = cells[i]
+                        b_rule[ns_] = k
+                        b_exact[ns_] = exact
+                        b_split[ns_] = 1 if split else 0
+                        b_dx[ns_] = rule_dx[k]
+                        ns_ += 1
+            if rr:
+                # A module no rule fires for: only its processed bit changes (or, when it is the
+                # round's last, every processed bit clears), so the row is edited word-wise.
+                ends = n_proc + 1 == n
+                for i in range(n):
+                    if (fld[i] & 1) or fire[i] >= 0:
+                        continue
+                    out = b_rows[ns_]
+                    for t in range(w):
+                        out[t] = states[cur, t]
+                    if ends:
+                        for t in range(w):
+                            out[t] &= ~proc_bits[t]
+                    else:
+                        out[i // per] |= _U1 << np.uint64((i % per) * fbw)
+                    b_cell[ns_] = cells[i]
+                    b_rule[ns_] = -1
+                    b_exact[ns_] = 1
+                    b_split[ns_] = 0
+                    b_dx[ns_] = 0
+                    ns_ += 1
+            for i in range(n):
+                grid[cells[i]] = bases[b, cells[i]]
+        b_count[nb_] = ns_
+        u_end = u
+        # -- hashes, and prefetches of the slots and of the rows they point at --------------
+        for s in range(ns_):
+            b_hash[s] = _hash_row(b_rows[s], w)
+        if prefetch:
+            for s in range(ns_):
+                _prefetch(table, np.int64(b_hash[s] & tmask))
+            for s in range(ns_):
+                entry = table[np.int64(b_hash[s] & tmask)]
+                if entry >= 0 and (entry >> 32) == np.int64(b_hash[s] >> np.uint64(33)):
+                    _prefetch(states, entry & 0xFFFFFFFF)
+        # -- look up and insert in order -------------------------------------------------------
+        j = 0
+        for u in range(ctr[2], u_end):
+            if flags[u] & 1:
+                edge_start[u] = ctr[1]
+                ctr[2] += 1
+                continue
+            edge_start[u] = ctr[1]
+            done_budget += 1
+            ctr[3] += 1
+            if b_dead[j]:
+                flags[u] |= 2
+                ctr[2] += 1
+                j += 1
+                continue
+            for s in range(b_count[j], b_count[j + 1]):
+                v, slot = _find(states, table, b_rows[s], w, b_hash[s])
                 if v < 0:
                     if ctr[0] >= limit:
                         ctr[4] = stamp
@@ -480,22 +559,22 @@ def _search(
                     v = ctr[0]
                     ctr[0] += 1
                     for t in range(w):
-                        states[v, t] = row[t]
-                    table[slot] = _entry(row, w, v)
+                        states[v, t] = b_rows[s, t]
+                    table[slot] = (np.int64(b_hash[s] >> np.uint64(33)) << 32) | v
                     parent[v] = u
-                    via_cell[v] = cells[i]
-                    via_rule[v] = -1
-                    via_exact[v] = 1
-                    flags[v] = 0
+                    via_cell[v] = b_cell[s]
+                    via_rule[v] = b_rule[s]
+                    via_exact[v] = b_exact[s]
+                    flags[v] = b_split[s]
                 ed = ctr[1]
-                edge_src[ed] = u
                 edge_dst[ed] = v
-                edge_dx[ed] = 0
-                edge_exact[ed] = 1
+                edge_info[ed] = (b_dx[s] << 1) | b_exact[s]
+                ctr[5] += 1 - b_exact[s]
                 ctr[1] += 1
-        if not any_succ:
-            flags[u] |= 2
-        ctr[2] += 1
+            if b_count[j] == b_count[j + 1]:
+                flags[u] |= 2
+            ctr[2] += 1
+            j += 1
     ctr[4] = stamp
     return _DONE
 
@@ -557,7 +636,7 @@ class CompiledSpace:
             solid = np.unpackbits(bits, bitorder="little")[: ex.fbits].astype(bool)
             bases[r, solid] = 1  # OBSTACLE
         self.bases = bases
-        self.prm = np.zeros(18, np.int64)
+        self.prm = np.zeros(19, np.int64)
         p = self.prm
         p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = (
             self.n_words,
@@ -569,6 +648,7 @@ class CompiledSpace:
         p[P_RR], p[P_FW], p[P_FBITS], p[P_PAD] = int(ex.round_robin), ex.fw, ex.fbits, ex.pad
         p[P_INVARIANT], p[P_EAST], p[P_RX] = int(ex.zones.invariant), ex.zones.east, ex.rx
         p[P_FX_LO], p[P_N_FX], p[P_CODE_WORD], p[P_PER_WORD] = fx_lo, len(fx_range), code_word, per
+        p[P_PREFETCH] = 1
 
     @property
     def key_bytes(self) -> int:
@@ -614,31 +694,29 @@ class CompiledSpace:
         limit = max_states if max_states is not None else 2**31 - 1
         limit = min(limit, 2**31 - 1)
         self.prm[P_LIMIT] = limit
-        cap = min(limit, 1 << 12) + 3 * n
-        ecap = 4 * cap
+        bmax = _BATCH * 3 * n  # the most states and edges one batch of expansions adds
+        cap = min(limit, (1 << 12) + bmax)
+        ecap = 4 * cap + bmax
         states = np.zeros((cap, w), np.uint64)
-        table = np.full(_pow2(4 * cap), -1, np.int64)
         parent = np.empty(cap, np.int32)
         via_cell = np.empty(cap, np.int16)  # frame cells < 2**15 (Explorer checks)
         via_rule = np.empty(cap, np.int8)
         via_exact = np.empty(cap, np.int8)
         flags = np.zeros(cap, np.uint8)
-        edge_src = np.empty(ecap, np.int32)
+        edge_start = np.empty(cap + 1, np.int64)
         edge_dst = np.empty(ecap, np.int32)
-        edge_dx = np.empty(ecap, np.int8)
-        edge_exact = np.empty(ecap, np.int8)
-        start = self.row_of_key(self.explorer.start_key())
-        states[0] = start
-        table = _rehash(states, 1, table.shape[0])
+        edge_info = np.empty(ecap, np.int8)
+        states[0] = self.row_of_key(self.explorer.start_key())
+        table = _rehash(states, 1, _pow2(2 * (1 + bmax)))
         parent[0], via_cell[0], via_rule[0], via_exact[0], flags[0] = -1, -1, -1, 1, 0
-        ctr = np.array([1, 0, 0, 0, 0], np.int64)
+        ctr = np.array([1, 0, 0, 0, 0, 0], np.int64)
         complete = True
         budget = 1 << 16
         last = t0
         while True:
             status = _search(
                 self.prm, ctr, budget, states, table, parent, via_cell, via_rule, via_exact, flags,
-                edge_src, edge_dst, edge_dx, edge_exact, self.test_start, self.test_off,
+                edge_start, edge_dst, edge_info, self.test_start, self.test_off,
                 self.test_mask, self.rule_off, self.rule_dx, self.rule_moves, self.rule_set, self.bases,
             )  # fmt: skip
             if status == _DONE:
@@ -648,24 +726,20 @@ class CompiledSpace:
                 break
             if status == _GROW:
                 ns, ne = int(ctr[0]), int(ctr[1])
-                if ns + 3 * n > states.shape[0]:
-                    grow = 2 if states.shape[0] < 1 << 23 else 1.5
-                    new_cap = min(int(grow * states.shape[0]), max(limit + 3 * n, states.shape[0] + 1))
-                    new_cap = max(new_cap, ns + 3 * n)
-                    states = _grown(states, new_cap, ns)
-                    parent, via_cell, via_rule, via_exact, flags = (
-                        _grown(a, new_cap, ns) for a in (parent, via_cell, via_rule, via_exact, flags)
-                    )
-                if ne + 3 * n > edge_dst.shape[0]:
-                    # doubling while small, then by half: a 5x4 run holds ~0.5G edges
-                    new_e = edge_dst.shape[0] * (2 if edge_dst.shape[0] < 1 << 26 else 1.5)
-                    new_e = int(new_e) + 3 * n
-                    edge_src, edge_dst, edge_dx, edge_exact = (
-                        _grown(a, new_e, ne) for a in (edge_src, edge_dst, edge_dx, edge_exact)
-                    )
-                if 2 * (ns + 3 * n) > table.shape[0]:
+                if min(ns + bmax, limit) > states.shape[0]:
+                    new_cap = min(_grown_size(states.shape[0]), limit)
+                    new_cap = max(new_cap, min(ns + bmax, limit))
+                    for a in (states, parent, via_cell, via_rule, via_exact, flags):
+                        _resize(a, new_cap)
+                    _resize(edge_start, new_cap + 1)
+                if ne + bmax > edge_dst.shape[0]:
+                    new_e = max(_grown_size(edge_dst.shape[0]), ne + bmax)
+                    _resize(edge_dst, new_e)
+                    _resize(edge_info, new_e)
+                if 2 * (ns + bmax) > table.shape[0]:
+                    size = _pow2(2 * (ns + bmax))
                     table = None  # free before the bigger one is built
-                    table = _rehash(states, ns, _pow2(4 * (ns + 3 * n)))
+                    table = _rehash(states, ns, size)
             now = time.perf_counter()
             if progress is not None and now - last >= 1.0:
                 last = now
@@ -678,15 +752,29 @@ class CompiledSpace:
                     }
                 )
         ns, ne = int(ctr[0]), int(ctr[1])
+        # States not expanded (the bound stopped the search at ctr[2]) have no edges.
+        edge_start[int(ctr[2]) + (0 if complete else 1) : ns + 1] = ne
         held = sum(
             a.nbytes
-            for a in (states, table, parent, via_cell, via_rule, via_exact, flags)
-            + (edge_src, edge_dst, edge_dx, edge_exact)
+            for a in (
+                states,
+                table,
+                parent,
+                via_cell,
+                via_rule,
+                via_exact,
+                flags,
+                edge_start,
+                edge_dst,
+                edge_info,
+            )
         )
         # Bytes per state: what the arrays hold per stored state and edge (their spare capacity
         # is not counted, the hash table is, at its actual size).
-        used = ns * (8 * w + 4 + 2 + 1 + 1 + 1) + ne * (4 + 4 + 1 + 1) + table.nbytes
-        flags = flags[:ns]
+        used = ns * (8 * w + 4 + 2 + 1 + 1 + 1 + 8) + ne * (4 + 1) + table.nbytes
+        del table
+        indptr = edge_start[: ns + 1]
+        info = edge_info[:ne]
         seconds = time.perf_counter() - t0
         return Exploration(
             rules=self.explorer.rules,
@@ -697,19 +785,57 @@ class CompiledSpace:
             parent=parent[:ns],
             via_cell=via_cell[:ns],
             via_rule=via_rule[:ns],
-            edge_src=edge_src[:ne],
+            edge_src=EdgeColumn(ne, lambda idx: np.searchsorted(indptr, idx, side="right") - 1, indptr),
             edge_dst=edge_dst[:ne],
-            edge_dx=edge_dx[:ne],
-            split_states=np.nonzero(flags & 1)[0],
-            deadlock_states=np.nonzero(flags & 2)[0],
+            edge_dx=EdgeColumn(ne, lambda idx: info[idx] >> 1),
+            split_states=np.nonzero(flags[:ns] & 1)[0],
+            deadlock_states=np.nonzero(flags[:ns] & 2)[0],
             complete=complete,
             via_exact=via_exact[:ns],
-            edge_exact=edge_exact[:ne],
+            edge_exact=EdgeColumn(ne, lambda idx: info[idx] & 1),
             seconds=seconds,
             bytes_per_state=used / max(1, ns),
             expanded=int(ctr[3]),
             info={"key_bytes": self.key_bytes, "held_bytes": held},
+            edge_indptr=indptr,
+            edge_weight=(info, 1),
+            all_exact=int(ctr[5]) == 0,
         )
+
+
+class EdgeColumn(Sequence):
+    """One per-edge column computed on access from the compact arrays the search keeps.
+
+    The compiled search stores per edge only its target and one byte ``dx << 1 | exact``, and
+    per state where its edges start (edges are grouped by source); ``edge_src``, ``edge_dx`` and
+    ``edge_exact`` are these views, so they cost nothing until asked for.
+    ``np.asarray(column)`` builds the whole column (``indptr`` given: the sources by repeat).
+    """
+
+    def __init__(self, length: int, take: Callable[[Any], Any], indptr: np.ndarray | None = None) -> None:
+        self.length, self.take, self.indptr = length, take, indptr
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return self.take(np.arange(self.length)[i])
+        if isinstance(i, (int, np.integer)):
+            if not -self.length <= i < self.length:
+                raise IndexError(i)
+            return int(self.take(int(i) % self.length))
+        return self.take(np.asarray(i, np.int64))
+
+    def __iter__(self) -> Iterator[int]:
+        yield from np.asarray(self).tolist()
+
+    def __array__(self, dtype=None, copy=None):
+        if self.indptr is not None:
+            out = np.repeat(np.arange(len(self.indptr) - 1, dtype=np.int32), np.diff(self.indptr))
+        else:
+            out = self.take(np.arange(self.length))
+        return out if dtype is None else out.astype(dtype)
 
 
 class KeyView(Sequence):
@@ -735,7 +861,12 @@ def _pow2(x: int) -> int:
     return 1 << max(4, int(x - 1).bit_length())
 
 
-def _grown(a: np.ndarray, cap: int, used: int) -> np.ndarray:
-    out = np.zeros((cap, *a.shape[1:]), a.dtype) if a.ndim > 1 else np.empty(cap, a.dtype)
-    out[:used] = a[:used]
-    return out
+def _grown_size(cap: int) -> int:
+    """Doubling while small, then by a quarter (a 5x4 run holds ~0.45G edges)."""
+    return 2 * cap if cap < 1 << 24 else cap + cap // 4
+
+
+def _resize(a: np.ndarray, cap: int) -> None:
+    """Grow ``a`` in place to ``cap`` rows: ``realloc``, which for large blocks moves pages
+    (``mremap``) instead of copying, so old and new never both take memory."""
+    a.resize((cap, *a.shape[1:]), refcheck=False)

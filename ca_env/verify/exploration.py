@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape
@@ -40,6 +41,12 @@ class Exploration:
     bytes_per_state: float
     expanded: int = 0
     info: dict = field(default_factory=dict)
+    # The compiled search's compact form of the edges (None from the reference): where each
+    # state's edges start (``edge_indptr[u] .. edge_indptr[u + 1]``, edges grouped by source), and
+    # the weights as (array, shift): ``edge_dx[e] == array[e] >> shift``.
+    edge_indptr: Any = None  # a numpy int64 array, or None
+    edge_weight: tuple | None = None
+    all_exact: bool | None = None  # every edge exact (None: look at edge_exact)
 
     @property
     def num_states(self) -> int:

@@ -15,6 +15,7 @@ piece, some rule applies, cycle displacement) is a function of the image.
 
 from __future__ import annotations
 
+import os
 import time
 from array import array
 from collections import deque
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
+from ca_env.core.limits import MAX_BYTES_ENV, max_bytes
 from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape
 from ca_env.rulelang import RuleSet
@@ -40,30 +42,39 @@ MAX_FRAME_CELLS = 2**15 - 1
 
 
 #: Ceiling of the default state bound, and the bytes a state costs the compiled search and the
-#: cycle analysis together (a generous figure: about 120 measured for the search, plus the SCC
-#: pass's per-edge arrays), from which the bound is derived when memory is short.
+#: cycle analysis together at their peak (measured: 155 for 6x3 and 5x4 at 32-byte states,
+#: ~10 edges a state; the figure leaves a margin), from which the bound is derived.
 DEFAULT_MAX_STATES = 50_000_000
-_BYTES_PER_STATE_BUDGET = 400
+_BYTES_PER_STATE_BUDGET = 200
+#: Share of the available memory the default bound may plan to use.
+_MEMORY_SHARE = 0.8
 
 
 def default_max_states() -> int:
-    """The state bound used when none is given: half the available memory, at most 50M.
+    """The state bound used when none is given: the memory bound over the peak bytes a state
+    costs, at least 1M and at most 50M.
 
-    Why: an unbounded search on a too-large robot would end in a MemoryError (or the OOM killer)
-    after minutes; a bound ends it with the verdict "unknown (bound reached)" instead.
+    The memory bound is ``CA_ENV_MAX_BYTES`` when set (see ``core/limits.py``), else 80 % of
+    the available memory (``MemAvailable``). Why: an unbounded search on a too-large robot would
+    end in a MemoryError (or the OOM killer) after minutes; a bound ends it with the verdict
+    "unknown (bound reached)" instead.
     """
-    avail = None
-    try:
-        with open("/proc/meminfo", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    avail = int(line.split()[1]) * 1024
-                    break
-    except OSError:
-        pass
-    if avail is None:
-        return DEFAULT_MAX_STATES
-    return int(max(1_000_000, min(DEFAULT_MAX_STATES, avail // 2 // _BYTES_PER_STATE_BUDGET)))
+    if os.environ.get(MAX_BYTES_ENV, "").strip():
+        budget = max_bytes()
+    else:
+        avail = None
+        try:
+            with open("/proc/meminfo", encoding="ascii") as fh:
+                for line in fh:
+                    if line.startswith("MemAvailable:"):
+                        avail = int(line.split()[1]) * 1024
+                        break
+        except OSError:
+            pass
+        if avail is None:
+            return DEFAULT_MAX_STATES
+        budget = int(avail * _MEMORY_SHARE)
+    return int(max(1_000_000, min(DEFAULT_MAX_STATES, budget // _BYTES_PER_STATE_BUDGET)))
 
 
 class VerifyError(ValueError):

@@ -16,21 +16,33 @@ cycle with total <= 0 is a livelock that stays put or drifts west. Deciding whet
 
 from __future__ import annotations
 
-from collections import deque
-
 import numba as nb
 import numpy as np
 
 
+@nb.njit(cache=True, inline="always")
+def _allowed(v, t, e, mode, comp1, w, shift, pot):
+    """Whether edge e (v -> t) is in the subgraph: mode 0 every edge; mode 1 the edges inside
+    a component of ``comp1`` whose reduced weight ``w + pot[v] - pot[t]`` is 0."""
+    if mode == 0:
+        return True
+    if comp1[v] != comp1[t]:
+        return False
+    return (np.int64(w[e]) >> shift) + pot[v] - pot[t] == 0
+
+
 @nb.njit(cache=True)
-def _tarjan(n, indptr, targets):
-    """SCC id per node (iterative Tarjan over CSR arrays; no recursion)."""
-    index = np.full(n, -1, np.int64)
-    low = np.zeros(n, np.int64)
+def _tarjan(n, indptr, targets, mode, comp1, w, shift, pot):
+    """SCC id per node (iterative Tarjan over CSR arrays, edges filtered by :func:`_allowed`).
+
+    int32 per-node arrays (the call stack's edge positions int64): 29 bytes a node.
+    """
+    index = np.full(n, -1, np.int32)
+    low = np.zeros(n, np.int32)
     on_stack = np.zeros(n, np.bool_)
-    comp = np.full(n, -1, np.int64)
-    stack = np.empty(n, np.int64)
-    call_node = np.empty(n, np.int64)
+    comp = np.full(n, -1, np.int32)
+    stack = np.empty(n, np.int32)
+    call_node = np.empty(n, np.int32)
     call_edge = np.empty(n, np.int64)
     sp = 0
     counter = 0
@@ -52,27 +64,29 @@ def _tarjan(n, indptr, targets):
             e = call_edge[depth]
             if e < indptr[v + 1]:
                 call_edge[depth] = e + 1
-                w = targets[e]
-                if index[w] < 0:
-                    index[w] = counter
-                    low[w] = counter
+                w_ = targets[e]
+                if not _allowed(v, w_, e, mode, comp1, w, shift, pot):
+                    continue
+                if index[w_] < 0:
+                    index[w_] = counter
+                    low[w_] = counter
                     counter += 1
-                    stack[sp] = w
+                    stack[sp] = w_
                     sp += 1
-                    on_stack[w] = True
+                    on_stack[w_] = True
                     depth += 1
-                    call_node[depth] = w
-                    call_edge[depth] = indptr[w]
-                elif on_stack[w] and index[w] < low[v]:
-                    low[v] = index[w]
+                    call_node[depth] = w_
+                    call_edge[depth] = indptr[w_]
+                elif on_stack[w_] and index[w_] < low[v]:
+                    low[v] = index[w_]
             else:
                 if low[v] == index[v]:
                     while True:
                         sp -= 1
-                        w = stack[sp]
-                        on_stack[w] = False
-                        comp[w] = n_comp
-                        if w == v:
+                        w_ = stack[sp]
+                        on_stack[w_] = False
+                        comp[w_] = n_comp
+                        if w_ == v:
                             break
                     n_comp += 1
                 depth -= 1
@@ -92,11 +106,88 @@ def _is_sorted(a):
 
 
 @nb.njit(cache=True)
-def _same_component(comp, src, dst):
-    out = np.empty(src.shape[0], np.bool_)
-    for e in range(src.shape[0]):
-        out[e] = comp[src[e]] == comp[dst[e]]
+def _scan(n, indptr, targets, comp, mode, comp1, w, shift, pot, depth):
+    """Over the edges allowed in ``mode`` that lie inside a component of ``comp``:
+    (how many, how many have negative weight, the source nearest the start by ``depth``,
+    first in order among ties; -1 when there are none)."""
+    count = 0
+    negative = 0
+    best = -1
+    for v in range(n):
+        for e in range(indptr[v], indptr[v + 1]):
+            t = targets[e]
+            if comp[v] != comp[t] or not _allowed(v, t, e, mode, comp1, w, shift, pot):
+                continue
+            count += 1
+            if (np.int64(w[e]) >> shift) < 0:
+                negative += 1
+            if best < 0 or depth[v] < depth[best]:
+                best = v
+    return count, negative, best
+
+
+@nb.njit(cache=True)
+def _inside_mask(n, indptr, targets, comp):
+    out = np.zeros(targets.shape[0], np.bool_)
+    for v in range(n):
+        for e in range(indptr[v], indptr[v + 1]):
+            out[e] = comp[v] == comp[targets[e]]
     return out
+
+
+@nb.njit(cache=True)
+def _cycle_bfs(n, indptr, targets, start, comp, comp1, w, shift, pot):
+    """CSR positions of a shortest cycle from ``start`` back to it over the edges of the zero
+    subgraph inside ``comp``'s components (BFS, edges of a node in order)."""
+    prev = np.full(n, -1, np.int64)
+    seen = np.zeros(n, np.bool_)
+    queue = np.empty(n, np.int32)
+    src_of = np.full(n, -1, np.int32)
+    head = 0
+    tail = 1
+    queue[0] = start
+    seen[start] = True
+    while head < tail:
+        u = queue[head]
+        head += 1
+        for e in range(indptr[u], indptr[u + 1]):
+            v = targets[e]
+            if comp[u] != comp[v] or not _allowed(u, v, e, 1, comp1, w, shift, pot):
+                continue
+            if v == start:
+                path = [e]
+                x = u
+                while x != start:
+                    path.append(prev[x])
+                    x = src_of[x]
+                return path[::-1]
+            if not seen[v]:
+                seen[v] = True
+                prev[v] = e
+                src_of[v] = u
+                queue[tail] = v
+                tail += 1
+    return [np.int64(-1)]
+
+
+def _csr(n: int, src: np.ndarray, dst: np.ndarray):
+    """(indptr, targets, order) of an edge list; order maps CSR positions to edge indices
+    (None when the edges are already grouped by source, as the BFS stores them)."""
+    src = np.asarray(src)
+    dst = np.asarray(dst)
+    order = None
+    if _is_sorted(src):
+        targets = np.ascontiguousarray(dst)
+    else:
+        order = np.argsort(src, kind="stable")
+        targets = np.ascontiguousarray(dst[order], dtype=np.int64)
+    indptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
+    return indptr, targets, order
+
+
+_NO_POT = np.zeros(1, np.int64)
+_NO_COMP = np.zeros(1, np.int32)
 
 
 def strongly_connected(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -105,25 +196,8 @@ def strongly_connected(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     Edges already grouped by source (the BFS's order) are used in place: on tens of millions
     of edges the sort and its int64 copies would cost more memory than the search itself.
     """
-    src = np.asarray(src)
-    dst = np.asarray(dst)
-    if _is_sorted(src):
-        targets = np.ascontiguousarray(dst)
-    else:
-        order = np.argsort(src, kind="stable")
-        targets = np.ascontiguousarray(dst[order], dtype=np.int64)
-        del order
-    indptr = np.zeros(n + 1, np.int64)
-    np.cumsum(np.bincount(src, minlength=n), out=indptr[1:])
-    return _tarjan(n, indptr, targets)
-
-
-def _cyclic_edges(n: int, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Mask of the edges that lie on some cycle (both ends in one SCC)."""
-    if len(src) == 0:
-        return np.zeros(0, bool)
-    comp = strongly_connected(n, src, dst)
-    return _same_component(comp, np.asarray(src), np.asarray(dst))
+    indptr, targets, _ = _csr(n, src, dst)
+    return _tarjan(n, indptr, targets, 0, _NO_COMP, _NO_POT, 0, _NO_POT)
 
 
 @nb.njit(cache=True)
@@ -176,31 +250,6 @@ def _bellman_ford(n: int, src: np.ndarray, dst: np.ndarray, w: np.ndarray):
     return None, cycle
 
 
-def _cycle_through(start: int, src: np.ndarray, dst: np.ndarray, allowed: np.ndarray) -> list[int]:
-    """Edge indices of a shortest cycle from ``start`` back to itself using allowed edges."""
-    out: dict[int, list[int]] = {}
-    for e in np.nonzero(allowed)[0]:
-        out.setdefault(int(src[e]), []).append(int(e))
-    prev: dict[int, int] = {}
-    queue = deque([start])
-    seen = {start}
-    while queue:
-        u = queue.popleft()
-        for e in out.get(u, ()):
-            v = int(dst[e])
-            if v == start:
-                path = [e]
-                while u != start:
-                    path.append(prev[u])
-                    u = int(src[prev[u]])
-                return path[::-1]
-            if v not in seen:
-                seen.add(v)
-                prev[v] = e
-                queue.append(v)
-    raise AssertionError("no cycle through a node of a cyclic component")  # pragma: no cover
-
-
 def find_non_progress_cycle(
     n: int, src: np.ndarray, dst: np.ndarray, dx: np.ndarray, depth: np.ndarray
 ) -> list[int] | None:
@@ -208,34 +257,51 @@ def find_non_progress_cycle(
 
     Among zero cycles, the one through the state closest to the start (BFS ``depth``) is returned.
     """
-    src = np.asarray(src)  # int32 or int64 as given: no wide copies of large edge arrays
-    dst = np.asarray(dst)
     w = np.asarray(dx)
-    if not (np.issubdtype(src.dtype, np.integer) and np.issubdtype(dst.dtype, np.integer)):
-        src, dst = src.astype(np.int64), dst.astype(np.int64)
     if not np.issubdtype(w.dtype, np.integer):
         w = w.astype(np.int64)
-    inside = _cyclic_edges(n, src, dst)
-    if not inside.any():
+    indptr, targets, order = _csr(n, src, dst)
+    cycle = find_non_progress_cycle_csr(n, indptr, targets, w if order is None else w[order], 0, depth)
+    if cycle is None or order is None:
+        return cycle
+    return [int(order[e]) for e in cycle]
+
+
+def find_non_progress_cycle_csr(
+    n: int, indptr: np.ndarray, targets: np.ndarray, w: np.ndarray, shift: int, depth: np.ndarray
+) -> list[int] | None:
+    """:func:`find_non_progress_cycle` on edges grouped by source: node v's edges are the
+    positions ``indptr[v] .. indptr[v + 1]``, to ``targets[e]``, of weight ``w[e] >> shift``
+    (the compiled search packs an exact flag below the weight). Returns CSR positions.
+
+    No array over the edges is made (the subgraphs are predicates on the per-node components
+    and potentials), so the analysis of a 5x4 run's 0.44G edges adds about 40 bytes a node.
+    """
+    indptr = np.asarray(indptr, np.int64)
+    targets = np.asarray(targets)
+    depth = np.asarray(depth)
+    if len(targets) == 0:
         return None
-    if (inside & (w < 0)).any():
-        e_in = np.nonzero(inside)[0]
-        pot, neg = _bellman_ford(n, src[e_in], dst[e_in], w[e_in])
+    comp1 = _tarjan(n, indptr, targets, 0, _NO_COMP, w, shift, _NO_POT)
+    inside, negative, _ = _scan(n, indptr, targets, comp1, 0, _NO_COMP, w, shift, _NO_POT, depth)
+    if inside == 0:
+        return None
+    pot = np.zeros(n, np.int64)
+    if negative:
+        e_in = np.nonzero(_inside_mask(n, indptr, targets, comp1))[0]
+        src_in = (np.searchsorted(indptr, e_in, side="right") - 1).astype(np.int64)
+        dst_in = np.asarray(targets[e_in], np.int64)
+        w_in = np.asarray(w[e_in], np.int64) >> shift
+        pot_, neg = _bellman_ford(n, src_in, dst_in, w_in)
         if neg is not None:
             return [int(e_in[e]) for e in neg]
-        zero = np.zeros(len(src), bool)
-        zero[e_in] = (w[e_in].astype(np.int64) + pot[src[e_in]] - pot[dst[e_in]]) == 0
-        del e_in
-    else:  # pi = 0: the reduced weights are the weights (no index arrays over all edges)
-        zero = inside & (w == 0)
-    del inside
-    if not zero.any():
+        pot = pot_
+        del e_in, src_in, dst_in, w_in
+    zero, _, _ = _scan(n, indptr, targets, comp1, 1, comp1, w, shift, pot, depth)
+    if zero == 0:
         return None
-    z_idx = np.nonzero(zero)[0]
-    on_cycle = np.zeros(len(src), bool)
-    on_cycle[z_idx] = _cyclic_edges(n, src[z_idx], dst[z_idx])
-    if not on_cycle.any():
+    comp2 = _tarjan(n, indptr, targets, 1, comp1, w, shift, pot)
+    on_cycle, _, start = _scan(n, indptr, targets, comp2, 1, comp1, w, shift, pot, depth)
+    if on_cycle == 0:
         return None
-    candidates = np.unique(src[on_cycle])
-    start = int(candidates[np.argmin(depth[candidates])])
-    return _cycle_through(start, src, dst, on_cycle)
+    return [int(e) for e in _cycle_bfs(n, indptr, targets, start, comp2, comp1, w, shift, pot)]

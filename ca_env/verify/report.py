@@ -16,7 +16,7 @@ from ca_env.core.world import Shape, parse_shape
 from ca_env.rulelang import RuleSet, load_rules
 from ca_env.verify.compiled import bfs_depths
 from ca_env.verify.explore import IDLE, Exploration, Explorer, default_max_states
-from ca_env.verify.graph import find_non_progress_cycle
+from ca_env.verify.graph import find_non_progress_cycle, find_non_progress_cycle_csr
 
 HOLDS = "holds"
 VIOLATED = "violated"
@@ -134,13 +134,19 @@ def verify(
     t0 = time.perf_counter()
     ex = explorer.explore(max_states, reference=reference, progress=progress)
     depth = _depths(ex)
-    cycle = find_non_progress_cycle(
-        ex.num_states, np.asarray(ex.edge_src), np.asarray(ex.edge_dst), np.asarray(ex.edge_dx), depth
-    )
+    if ex.edge_indptr is not None and ex.edge_weight is not None:  # the compiled search's CSR
+        weights, shift = ex.edge_weight
+        cycle = find_non_progress_cycle_csr(
+            ex.num_states, np.asarray(ex.edge_indptr), np.asarray(ex.edge_dst), weights, shift, depth
+        )
+    else:
+        cycle = find_non_progress_cycle(
+            ex.num_states, np.asarray(ex.edge_src), np.asarray(ex.edge_dst), np.asarray(ex.edge_dx), depth
+        )
     seconds = time.perf_counter() - t0
     undecided = UNKNOWN_BOUND if not ex.complete else None
     exact_tree = np.asarray(ex.via_exact, np.int8)
-    exact_edge = np.asarray(ex.edge_exact, np.int8)
+    all_exact = ex.all_exact if ex.all_exact is not None else bool(np.asarray(ex.edge_exact, np.int8).all())
     inexact: set[str] = set()
     traces: dict[str, Trace] = {}
     verdicts: dict[str, str] = {}
@@ -156,10 +162,9 @@ def verify(
         if not exact_tree[ex.path_to(bad)].all():
             inexact.add("deadlock_free")
     if cycle is not None:
-        src = np.asarray(ex.edge_src)
-        total = int(np.asarray(ex.edge_dx, np.int64)[cycle].sum())
-        head = int(src[cycle[0]])
-        if not (exact_tree[ex.path_to(head)].all() and exact_edge[cycle].all()):
+        total = sum(int(ex.edge_dx[e]) for e in cycle)
+        head = int(ex.edge_src[cycle[0]])
+        if not (exact_tree[ex.path_to(head)].all() and all(int(ex.edge_exact[e]) for e in cycle)):
             inexact.add("progress")
         traces["progress"] = _trace(
             explorer,
@@ -182,7 +187,7 @@ def verify(
         states=ex.num_states,
         transitions=ex.num_transitions,
         complete=ex.complete,
-        exact=bool(exact_edge.all()),
+        exact=all_exact,
         verdicts=verdicts,
         seconds=seconds,
         states_per_second=ex.num_states / max(ex.seconds, 1e-9),
@@ -221,9 +226,7 @@ def _trace(
     states = np.full(n, explorer.rules.initial_state, np.uint8)
     start_pos, start_states = pos.copy(), states.copy()
     pairs = [(path[i], path[i + 1]) for i in range(len(path) - 1)]
-    dst = np.asarray(ex.edge_dst)
-    src = np.asarray(ex.edge_src)
-    pairs += [(int(src[e]), int(dst[e])) for e in cycle_edges]
+    pairs += [(int(ex.edge_src[e]), int(ex.edge_dst[e])) for e in cycle_edges]
     steps: list[Step] = []
     for u, v in pairs:
         p, k = _transition(explorer, ex.keys[u], ex.keys[v])
