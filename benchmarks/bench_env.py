@@ -9,8 +9,10 @@
   ``OMP_WAIT_POLICY=passive``).
 * The MaskablePPO path, 64 x 50 slots on one thread: sb3-contrib's ``get_action_masks(env)``
   then ``env.step`` (the env's side of ``collect_rollouts``), per wall-clock and per CPU second
-  of this process (on a loaded machine the CPU figure is the one that says what the code costs);
-  and the whole ``MaskablePPO.collect_rollouts`` with its network, for scale.
+  of this process (on a loaded machine the CPU figure is the one that says what the code costs),
+  the draw of the random legal actions that stand in for the network timed apart
+  (``..._with_draw`` includes it); and the whole ``MaskablePPO.collect_rollouts`` with its
+  network, for scale.
 * ``pettingzoo.sisl.pursuit_vN`` parallel API (8 pursuers), the newest version the installed
   pettingzoo ships (v5 in 1.27, v6 in 1.28, which turned v5 into a stub that raises), picked at
   run time; uniformly random actions; needs pygame and scipy (``pip install 'pettingzoo[sisl]'``).
@@ -87,23 +89,35 @@ def bench_vec(seconds: float, worlds: int = 64, parallel: bool = False) -> float
     return n / dt
 
 
-def bench_maskable_path(seconds: float, worlds: int = 64) -> tuple[float, float]:
+def bench_maskable_path(seconds: float, worlds: int = 64) -> dict[str, float]:
     """The env side of MaskablePPO's rollout collection, call for call: sb3-contrib's
     ``get_action_masks(env)`` (``np.stack(env.env_method("action_masks"))``), then
-    ``env.step(actions)`` (random legal actions stand in for the network)."""
+    ``env.step(actions)``. Random legal actions stand in for the network; their draw is timed
+    apart: ``wall`` and ``cpu`` (CPU time of this process) count the two env calls only,
+    ``with_draw`` the wall time with the draw."""
     from sb3_contrib.common.maskable.utils import get_action_masks
 
     venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="10x5", num_worlds=worlds, seed=0, max_cycles=500)
     venv.reset()
     rng = np.random.default_rng(0)
-
-    def step() -> int:
+    for _ in range(20):
         venv.step(_masked_random(get_action_masks(venv), rng))
-        return venv.num_envs
-
-    cpu = time.process_time()
-    n, dt = _timed(step, seconds, warmup=0)
-    return n / dt, n / (time.process_time() - cpu)  # wall, and CPU time of this process
+    clock, cpu_clock = time.perf_counter, time.process_time
+    total, wall, cpu, draw = 0, 0.0, 0.0, 0.0
+    start = clock()
+    while clock() - start < seconds:
+        w0, c0 = clock(), cpu_clock()
+        masks = get_action_masks(venv)
+        w1, c1 = clock(), cpu_clock()
+        actions = _masked_random(masks, rng)
+        w2, c2 = clock(), cpu_clock()
+        venv.step(actions)
+        w3, c3 = clock(), cpu_clock()
+        wall += (w1 - w0) + (w3 - w2)
+        cpu += (c1 - c0) + (c3 - c2)
+        draw += w2 - w1
+        total += venv.num_envs
+    return {"wall": total / wall, "cpu": total / cpu, "with_draw": total / (wall + draw)}
 
 
 def bench_maskable_collect(seconds: float, worlds: int = 64) -> float:
@@ -180,9 +194,10 @@ def main() -> None:
         "pursuit": pursuit,
         "pursuit_version": version,
     }
-    maskable_wall, maskable_cpu = bench_maskable_path(args.seconds)
-    results["vec_env_64x50_maskable_path"] = maskable_wall
-    results["vec_env_64x50_maskable_path_per_cpu_s"] = maskable_cpu
+    maskable = bench_maskable_path(args.seconds)
+    results["vec_env_64x50_maskable_path"] = maskable["wall"]
+    results["vec_env_64x50_maskable_path_per_cpu_s"] = maskable["cpu"]
+    results["vec_env_64x50_maskable_path_with_draw"] = maskable["with_draw"]
     results["maskable_ppo_collect_rollouts_64x50"] = bench_maskable_collect(args.seconds)
     meta = {
         "numba_threads": numba.get_num_threads(),

@@ -177,3 +177,98 @@ def test_serial_threaded_and_core_kernel_agree():
         np.testing.assert_array_equal(serial.world.stats, w.stats)
         _, mask, legal = out_s[:3]
     assert serial.world.stats[:, K.S_MOVES].min() > 0
+
+
+def test_env_method_masks_stack_to_the_mask_array():
+    """sb3-contrib's ``np.stack(env.env_method("action_masks"))`` gives the (num_envs, 9S) array,
+    a fresh plain one; item i of the sequence is slot i's mask; other stacks take numpy's path."""
+    from ca_env.envs.vec import MaskRow
+
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="4x3", num_worlds=3, num_states=2, seed=1)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        rows = venv.env_method("action_masks")
+        masks = np.stack(rows)
+        assert type(masks) is np.ndarray and masks.dtype == np.bool_ and masks.shape == (36, 18)
+        np.testing.assert_array_equal(masks, venv.action_masks())
+        assert len(rows) == venv.num_envs and all(isinstance(r, MaskRow) for r in rows)
+        for i in (0, 7, 35):
+            np.testing.assert_array_equal(rows[i], masks[i])
+        slow = np.stack(list(rows))  # not the env's tuple: numpy's own stack, same numbers
+        np.testing.assert_array_equal(slow, masks)
+        np.testing.assert_array_equal(np.stack(rows, axis=1), masks.T)
+        masks[:] = False  # a copy: the env's masks are untouched
+        assert venv.action_masks()[:, 0].all()
+        del rows
+        venv.step(masked_random(venv.action_masks(), rng))
+    np.testing.assert_array_equal(
+        venv.env_method("action_masks", indices=[2, 5]), venv.action_masks()[[2, 5]]
+    )
+
+
+def test_mask_rows_ownership():
+    """A held tuple of rows keeps the masks it was given; an unheld one is reused in place;
+    observations, rewards and dones are fresh arrays every step."""
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="6x3", num_worlds=4, seed=0)
+    obs = venv.reset()
+    rng = np.random.default_rng(0)
+    table = id(venv.env_method("action_masks"))
+    venv.step(masked_random(venv.action_masks(), rng))
+    assert id(venv.env_method("action_masks")) == table  # nobody held it: written in place
+    changed = False
+    for _ in range(10):
+        held = venv.env_method("action_masks")
+        before = np.stack(held)
+        kept = before.copy()
+        obs_kept = obs.copy()
+        obs, rew, done, _ = venv.step(masked_random(before, rng))
+        np.testing.assert_array_equal(np.stack(held), kept)  # still the masks it was given
+        np.testing.assert_array_equal(held[3], kept[3])
+        changed |= not np.array_equal(np.stack(venv.env_method("action_masks")), kept)
+        assert held is not venv.env_method("action_masks")
+        obs_prev = obs
+        obs, _, _, _ = venv.step(masked_random(venv.action_masks(), rng))
+        assert obs_prev is not obs and not np.shares_memory(obs_prev, obs)
+        del obs_kept
+    assert changed  # the masks did move on, so the checks above could fail
+
+
+def test_mask_rows_pickle_as_views():
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="4x3", num_worlds=2, seed=0)
+    venv.reset()
+    clone = pickle.loads(pickle.dumps(venv))
+    rows = clone.env_method("action_masks")
+    np.testing.assert_array_equal(np.stack(rows), venv.action_masks())
+    assert all(np.shares_memory(r, rows[0].base if rows[0].base is not None else rows[0]) for r in rows[:3])
+    del rows
+    actions = np.zeros(venv.num_envs, dtype=np.int64)
+    venv.step(actions), clone.step(actions)
+    np.testing.assert_array_equal(np.stack(clone.env_method("action_masks")), venv.action_masks())
+
+
+def test_maskable_ppo_collects_the_env_masks():
+    """MaskablePPO end to end on the tuple of rows: its rollout buffer holds exactly the masks
+    the env gave, and it acts only on legal actions."""
+    pytest.importorskip("sb3_contrib")
+    from sb3_contrib import MaskablePPO
+
+    venv = ca_env.make_vec("ca_env/Locomotion-v0", shape="4x3", num_worlds=4, num_states=2, max_cycles=20)
+    seen = []
+    original = venv.env_method
+
+    def spy(name, *args, **kwargs):
+        out = original(name, *args, **kwargs)
+        if name == "action_masks":
+            seen.append(np.stack(out))
+        return out
+
+    venv.env_method = spy  # type: ignore[method-assign]
+    model = MaskablePPO("MlpPolicy", venv, n_steps=16, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=16 * venv.num_envs * 2)
+    assert model.num_timesteps >= 16 * venv.num_envs * 2
+    buffer = model.rollout_buffer  # after training: flattened slot-major (swap_and_flatten)
+    last = np.stack(seen[-16:])  # the masks of the last rollout, (step, slot, action)
+    np.testing.assert_array_equal(buffer.action_masks.reshape(venv.num_envs, 16, -1).swapaxes(0, 1), last)
+    taken = buffer.actions.reshape(venv.num_envs, 16).T.astype(np.int64)
+    assert np.take_along_axis(last, taken[:, :, None], axis=2).all()

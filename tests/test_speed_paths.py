@@ -82,3 +82,35 @@ def test_evaluate_seeds_of_the_shipped_checkpoint() -> None:
     batched = evaluate_seeds(net, task, task.seeds)
     rules = [evaluate(make_policy(str(CHECKPOINT.with_suffix(".rules"))), task, s) for s in task.seeds]
     assert [e.metrics for e in batched] == [e.metrics for e in rules]
+
+
+@pytest.mark.parametrize(("radius", "num_states"), [(1, 1), (2, 1), (2, 3), (3, 4)])
+def test_world_observation_agrees_with_module_observation(radius: int, num_states: int) -> None:
+    """The flat-index observe of a whole world (the RL step's) gives what the per-module
+    observe gives (the AEC view's), on robots moved by random legal actions."""
+    from ca_env.core.observe import observe_all_serial, observe_module
+    from ca_env.envs.batched import LatticeBatch
+    from ca_env.envs.config import EnvConfig
+
+    lat = LatticeBatch(EnvConfig(shape="6x4", obs_range=radius, num_states=num_states), batch=3, seed=2)
+    rng = np.random.default_rng(0)
+    obs, mask, legal = lat.observe()
+    for _ in range(40):
+        scores = rng.random(mask.shape) * mask
+        scores[..., 0] += 1e-9
+        obs, mask, legal, *_ = lat.step(scores.argmax(axis=2), legal)
+    w, cfg = lat.world, lat.config
+    one_obs = np.empty(cfg.obs_shape, dtype=np.int8)
+    one_mask = np.empty(cfg.num_actions, dtype=np.int8)
+    for b in range(w.batch):
+        for i in range(w.modules):
+            bits = observe_module(
+                w.cells, w.pos, w.x0, w.y0, b, i, radius, lat.nbits, num_states, one_obs, one_mask
+            )
+            np.testing.assert_array_equal(one_obs, obs[b, i])
+            np.testing.assert_array_equal(one_mask, mask[b, i])
+            assert bits == legal[b, i]
+    again = np.empty_like(obs), np.empty_like(mask), np.empty_like(legal)
+    observe_all_serial(w.cells, w.pos, w.x0, w.y0, radius, lat.nbits, num_states, *again)
+    for fresh, stepped in zip(again, (obs, mask, legal), strict=True):
+        np.testing.assert_array_equal(fresh, stepped)

@@ -126,6 +126,17 @@ def ring_legal_mask(cells, b, z, gx, gy):
     return RING_LEGAL[code]
 
 
+@nb.njit(inline="always")
+def ring_legal_flat(flat, centre, width):
+    """:func:`ring_legal_mask` on the flattened cells: ``centre`` the module's flat index,
+    ``width`` the window's row length (unsigned reads, as the observation kernels do)."""
+    code = 0
+    for j in range(8):
+        c = flat[np.uint64(centre + _RING[j, 1] * width + _RING[j, 0])] & 0x7F
+        code += _POW3[j] * ((c >= MODULE) * 2 + (c == 1))
+    return RING_LEGAL[code]
+
+
 @nb.njit(cache=True, inline="always")
 def match_rule(cells, b, z, gx, gy, forbid, rx, ry):
     """Index of the first rule whose tests hold at (gx, gy), or -1.
@@ -270,7 +281,13 @@ def apply_move(cells, pos, state, stats, x0, y0, b, i, d, new_state):
         if dx < 0:
             stats[b, S_WEST] += 1
         cells[b, z, gy, gx] = MODULE + state[b, i]
-        if stats[b, S_DIRTY] == 0 and not locally_connected(cells, b, z, gx - dx, gy - dy, dx, dy):
+        # the local check matters only for a robot in one piece: one in pieces is flood-filled
+        # at the next check anyway (end_of_round, check_after_move), which clears S_DIRTY
+        if (
+            stats[b, S_DIRTY] == 0
+            and stats[b, S_COMPONENTS] == 1
+            and not locally_connected(cells, b, z, gx - dx, gy - dy, dx, dy)
+        ):
             stats[b, S_DIRTY] = 1
         return
     if new_state >= 0:
@@ -329,54 +346,53 @@ def world_components(cells, pos, x0, y0, b, scratch_pos, stack):
 
 @nb.njit(cache=True)
 def _components_window(cells, wpos, b, stack):
-    # wpos is (1, N, 3) of window coordinates for world b
+    # wpos is (1, N, 3) of window coordinates for world b; cells is C-contiguous. Cells are
+    # visited by flat index (no division per visit); x and y neighbours of a module are
+    # always inside the window (its margin), only z needs a bounds check.
     n = wpos.shape[1]
     depth = cells.shape[1]
     height = cells.shape[2]
     width = cells.shape[3]
+    plane = height * width
+    base = b * depth * plane
+    flat = cells.reshape(-1)
     count = 0
     largest = 0
     for start in range(n):
-        sx = wpos[0, start, 0]
-        sy = wpos[0, start, 1]
-        sz = wpos[0, start, 2]
-        if cells[b, sz, sy, sx] & 0x80:
+        first = base + (wpos[0, start, 2] * height + wpos[0, start, 1]) * width + wpos[0, start, 0]
+        if flat[np.uint64(first)] & 0x80:
             continue
         count += 1
-        cells[b, sz, sy, sx] |= 0x80
-        stack[0] = (sz * height + sy) * width + sx
+        flat[np.uint64(first)] |= 0x80
+        stack[0] = first
         top = 1
         size = 0
         while top > 0:
             top -= 1
             code = stack[top]
             size += 1
-            gx = code % width
-            rest = code // width
-            gy = rest % height
-            gz = rest // height
+            gz = (code - base) // plane if depth > 1 else 0
             for nb_i in range(6):
-                nz = gz
-                ny = gy
-                nx = gx
                 if nb_i == 0:
-                    nx += 1
+                    nxt = code + 1
                 elif nb_i == 1:
-                    nx -= 1
+                    nxt = code - 1
                 elif nb_i == 2:
-                    ny += 1
+                    nxt = code + width
                 elif nb_i == 3:
-                    ny -= 1
+                    nxt = code - width
                 elif nb_i == 4:
-                    nz += 1
+                    if gz + 1 >= depth:
+                        continue
+                    nxt = code + plane
                 else:
-                    nz -= 1
-                if nz < 0 or nz >= depth:
-                    continue
-                c = cells[b, nz, ny, nx]
+                    if gz < 1:
+                        continue
+                    nxt = code - plane
+                c = flat[np.uint64(nxt)]
                 if (c & 0x80) == 0 and c >= MODULE:
-                    cells[b, nz, ny, nx] = c | 0x80
-                    stack[top] = (nz * height + ny) * width + nx
+                    flat[np.uint64(nxt)] = c | 0x80
+                    stack[top] = nxt
                     top += 1
         if size > largest:
             largest = size

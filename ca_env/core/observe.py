@@ -77,25 +77,58 @@ def observe_one(cells, pos, x0, y0, b, i, radius, nbits, obs, mask, n_state_choi
     return legal
 
 
+@nb.njit(inline="always")
+def observe_world(cells, pos, x0, y0, b, radius, nbits, n_state_choices, obs, mask, legal):
+    """:func:`observe_one` for every module of world b into ``obs`` (B, N, C, k, k), ``mask``
+    (B, N, 9S) and ``legal`` (B, N): the same numbers, read and written by flat unsigned
+    index (no per-module views, no negative-index checks: twice as fast in the RL step).
+    Every array C-contiguous."""
+    n = pos.shape[1]
+    depth, height, width = cells.shape[1], cells.shape[2], cells.shape[3]
+    channels = obs.shape[2]
+    side = 2 * radius + 1
+    plane = side * side
+    n_actions = mask.shape[2]
+    flat = cells.reshape(-1)
+    obs_flat = obs.reshape(-1)
+    mask_flat = mask.reshape(-1)
+    for i in range(n):
+        z = pos[b, i, 2]
+        centre = ((b * depth + z) * height + pos[b, i, 1] - y0) * width + pos[b, i, 0] - x0[b]
+        out = (b * n + i) * channels * plane
+        for row in range(side):  # every channel written (no zeroing pass), as _encode would set it
+            line = centre + (row - radius) * width - radius
+            for col in range(side):
+                c = flat[np.uint64(line + col)] & 0x7F
+                is_module = c >= MODULE
+                k = out + row * side + col
+                obs_flat[np.uint64(k + CH_FREE * plane)] = c < MODULE and c != OBSTACLE
+                obs_flat[np.uint64(k + CH_MODULE * plane)] = is_module
+                obs_flat[np.uint64(k + CH_OBSTACLE * plane)] = c == OBSTACLE
+                s = c - MODULE if is_module else 0
+                for j in range(nbits):
+                    obs_flat[np.uint64(k + (BASE_CHANNELS + j) * plane)] = (s >> j) & 1
+        bits = K.ring_legal_flat(flat, centre, width)
+        legal[b, i] = bits
+        m = (b * n + i) * n_actions
+        for s in range(n_state_choices):
+            for d in range(NUM_ACTIONS):
+                mask_flat[np.uint64(m + s * NUM_ACTIONS + d)] = (bits >> d) & 1
+
+
 @nb.njit(parallel=True, cache=True)
 def observe_all(cells, pos, x0, y0, radius, nbits, n_state_choices, obs, mask, legal):
     """Every module of every world: ``obs`` (B, N, C, k, k) int8, ``mask`` (B, N, 9S) int8,
     ``legal`` (B, N) int64 9-bit legal-move masks."""
     for b in nb.prange(pos.shape[0]):
-        for i in range(pos.shape[1]):
-            legal[b, i] = observe_one(
-                cells, pos, x0, y0, b, i, radius, nbits, obs[b, i], mask[b, i], n_state_choices
-            )
+        observe_world(cells, pos, x0, y0, b, radius, nbits, n_state_choices, obs, mask, legal)
 
 
 @nb.njit(cache=True)
 def observe_all_serial(cells, pos, x0, y0, radius, nbits, n_state_choices, obs, mask, legal):
     """:func:`observe_all` on the calling thread (small batches: no thread-team start-up)."""
     for b in range(pos.shape[0]):
-        for i in range(pos.shape[1]):
-            legal[b, i] = observe_one(
-                cells, pos, x0, y0, b, i, radius, nbits, obs[b, i], mask[b, i], n_state_choices
-            )
+        observe_world(cells, pos, x0, y0, b, radius, nbits, n_state_choices, obs, mask, legal)
 
 
 @nb.njit(cache=True)

@@ -15,7 +15,7 @@ import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import NUM_ACTIONS
-from ca_env.core.observe import observe_one
+from ca_env.core.observe import observe_world
 from ca_env.core.rng import rng_permute
 
 #: an empty move log, for steps that record none
@@ -48,6 +48,20 @@ def execute_round(
     order = np.empty(n, dtype=np.int64)
     wpos = np.empty((1, n, 3), dtype=np.int64)
     stack = np.empty(n, dtype=np.int64)
+    _execute_round_in(
+        b, cells, pos, state, x0, y0, rng, stats, log, directions, new_states,
+        tmap, tx0, ty0, rx, ry, check_conn, order, wpos, stack,
+    )  # fmt: skip
+
+
+@nb.njit(inline="always")
+def _execute_round_in(
+    b, cells, pos, state, x0, y0, rng, stats, log, directions, new_states,
+    tmap, tx0, ty0, rx, ry, check_conn, order, wpos, stack,
+):  # fmt: skip
+    """:func:`execute_round` with its scratch arrays given: ``order`` and ``stack`` (N,),
+    ``wpos`` (1, N, 3), every entry written before it is read."""
+    n = pos.shape[1]
     for i in range(n):
         order[i] = i
     rng_permute(rng[b], order)
@@ -69,16 +83,29 @@ def execute_actions(
         )  # fmt: skip
 
 
-@nb.njit(cache=True)
+@nb.njit(inline="always")
+def _scratch(n):
+    """Working space of one world's round of n modules: directions, new states, order and
+    flood-fill stack (N,) int64, window positions (1, N, 3) int64."""
+    return (
+        np.empty(n, dtype=np.int64),
+        np.empty(n, dtype=np.int64),
+        np.empty(n, dtype=np.int64),
+        np.empty((1, n, 3), dtype=np.int64),
+        np.empty(n, dtype=np.int64),
+    )
+
+
+@nb.njit(inline="always")
 def _round_of_world(
     b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
     tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+    directions, new_states, order, wpos, stack,
 ):  # fmt: skip
     """World b's round: decode and mask its actions, execute them in a fresh random order
-    (:func:`execute_round`), book-keep, observe."""
+    (:func:`execute_round`), book-keep, observe. The last five arrays are working space
+    (:func:`_scratch`), overwritten before they are read, so one set serves every world."""
     n = pos.shape[1]
-    directions = np.empty(n, dtype=np.int64)
-    new_states = np.empty(n, dtype=np.int64)
     masked_out = 0
     for i in range(n):
         d, s, masked = decode_action(actions[b, i], legal[b, i], state[b, i], num_states)
@@ -88,30 +115,12 @@ def _round_of_world(
     illegal[b] = masked_out
     before[b, 0] = stats[b, K.S_SUM_X]
     before[b, 1] = stats[b, K.S_SKIPPED]
-    execute_round(
-        b,
-        cells,
-        pos,
-        state,
-        x0,
-        y0,
-        rng,
-        stats,
-        log,
-        directions,
-        new_states,
-        tmap,
-        tx0,
-        ty0,
-        rx,
-        ry,
-        check_conn,
-    )
+    _execute_round_in(
+        b, cells, pos, state, x0, y0, rng, stats, log, directions, new_states,
+        tmap, tx0, ty0, rx, ry, check_conn, order, wpos, stack,
+    )  # fmt: skip
     if stats[b, K.S_STATUS] == K.STATUS_OK:
-        for i in range(n):
-            new_legal[b, i] = observe_one(
-                cells, pos, x0, y0, b, i, radius, nbits, obs[b, i], mask[b, i], num_states
-            )
+        observe_world(cells, pos, x0, y0, b, radius, nbits, num_states, obs, mask, new_legal)
 
 
 @nb.njit(parallel=True, cache=True)
@@ -121,9 +130,11 @@ def round_and_observe(
 ):  # fmt: skip
     """The RL step of every world on numba's thread team (one fork/join per step)."""
     for b in nb.prange(pos.shape[0]):
+        directions, new_states, order, wpos, stack = _scratch(pos.shape[1])  # one set per world
         _round_of_world(
             b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
             tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+            directions, new_states, order, wpos, stack,
         )  # fmt: skip
 
 
@@ -133,10 +144,12 @@ def round_and_observe_serial(
     tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
 ):  # fmt: skip
     """:func:`round_and_observe` on the calling thread (one world: no thread team to start)."""
+    directions, new_states, order, wpos, stack = _scratch(pos.shape[1])  # one set for every world
     for b in range(pos.shape[0]):
         _round_of_world(
             b, cells, pos, state, x0, y0, rng, stats, log, actions, legal, num_states,
             tmap, tx0, ty0, rx, ry, check_conn, radius, nbits, obs, mask, new_legal, illegal, before,
+            directions, new_states, order, wpos, stack,
         )  # fmt: skip
 
 

@@ -105,18 +105,29 @@ class LatticeBatch:
                 self._begin_turns(int(b))
 
     # ----------------------------------------------------------------- observation
-    def observe(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Fresh arrays: obs (B, N, C, k, k) int8, action masks (B, N, 9S) int8, legal bits (B, N)."""
+    def observe(self, masks_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Fresh arrays: obs (B, N, C, k, k) int8, action masks (B, N, 9S) int8, legal bits (B, N).
+
+        ``masks_out``, a C-contiguous (B, N, 9S) int8 array, receives the masks instead of a
+        fresh one (and is what is returned)."""
         w, cfg = self.world, self.config
         b, n = w.batch, w.modules
         obs = np.empty((b, n, *cfg.obs_shape), dtype=np.int8)
-        mask = np.empty((b, n, cfg.num_actions), dtype=np.int8)
+        mask = self._masks_out(masks_out)
         legal = np.empty((b, n), dtype=np.int64)
         (observe_all if self.parallel else observe_all_serial)(
             w.cells, w.pos, w.x0, w.y0, cfg.obs_range, self.nbits, cfg.num_states, obs, mask, legal
         )
         self._restrict(mask, legal)
         return obs, mask, legal
+
+    def _masks_out(self, masks_out: np.ndarray | None) -> np.ndarray:
+        shape = (self.batch, self.shape.modules, self.config.num_actions)
+        if masks_out is None:
+            return np.empty(shape, dtype=np.int8)
+        if masks_out.shape != shape or masks_out.dtype != np.int8 or not masks_out.flags.c_contiguous:
+            raise ValueError(f"masks_out must be a C-contiguous {shape} int8 array")
+        return masks_out
 
     def allowed_moves(self) -> np.ndarray | None:
         """(B, N) 9-bit masks the schedule and the shield allow now (None: no restriction).
@@ -150,13 +161,14 @@ class LatticeBatch:
 
     # ----------------------------------------------------------------- dynamics
     def step(
-        self, actions: np.ndarray, legal: np.ndarray
+        self, actions: np.ndarray, legal: np.ndarray, masks_out: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One step for every world, then the new observations.
 
         ``actions`` (B, N) int64 already range-checked, ``legal`` the (B, N) bit masks they
-        were chosen on. Returns (obs, masks, legal bits) as :meth:`observe` does, and rewards
-        (B, N) float64 (per module), terminated (B,) bool, components (B,) int64.
+        were chosen on. Returns (obs, masks, legal bits) as :meth:`observe` does (``masks_out``
+        as there), and rewards (B, N) float64 (per module), terminated (B,) bool, components
+        (B,) int64.
         """
         w, cfg = self.world, self.config
         b, n = w.batch, w.modules
@@ -173,10 +185,10 @@ class LatticeBatch:
                 self.last_illegal, before, self.round_ended,
             )  # fmt: skip
             w.handle_growth()
-            obs, mask, new_legal = self.observe()
+            obs, mask, new_legal = self.observe(masks_out)
         else:
             obs = np.empty((b, n, *cfg.obs_shape), dtype=np.int8)
-            mask = np.empty((b, n, cfg.num_actions), dtype=np.int8)
+            mask = self._masks_out(masks_out)
             new_legal = np.empty((b, n), dtype=np.int64)
             (round_and_observe if self.parallel else round_and_observe_serial)(
                 w.cells, w.pos, w.state, w.x0, w.y0, w.rng, w.stats, NO_LOG,
@@ -185,25 +197,32 @@ class LatticeBatch:
                 cfg.obs_range, self.nbits, obs, mask, new_legal, self.last_illegal, before,
             )  # fmt: skip
             if w.handle_growth():  # a window was reallocated: observe again (rare)
-                obs, mask, new_legal = self.observe()
+                obs, mask, new_legal = self.observe(mask)
             else:
                 self._restrict(mask, new_legal)
         self.illegal += self.last_illegal
         self.steps += 1
         self.last_skipped = w.stats[:, K.S_SKIPPED] - before[:, 1]
-        tried = (((legal >> (actions % NUM_ACTIONS)) & 1) == 1) & (actions % NUM_ACTIONS != 0)
+        tried = None
+        if cfg.reward == "local":  # the one reward that looks at who tried to move
+            tried = (((legal >> (actions % NUM_ACTIONS)) & 1) == 1) & (actions % NUM_ACTIONS != 0)
         ended = self.round_ended if cfg.schedule == "turns" else np.ones(b, dtype=bool)
         rewards, terminated = self.outcome(before[:, 0], x_before, tried, ended)
         return obs, mask, new_legal, rewards, terminated, w.stats[:, K.S_COMPONENTS].copy()
 
     def outcome(
-        self, sum_x_before: np.ndarray, x_before: np.ndarray | None, tried: np.ndarray, ended: np.ndarray
+        self,
+        sum_x_before: np.ndarray,
+        x_before: np.ndarray | None,
+        tried: np.ndarray | None,
+        ended: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
         """Per-module rewards (B, N) and terminations (B,) of the step that just ran: the one
         place where the MDP's reward and episode end are defined (every view calls it).
 
         ``sum_x_before`` (B,) and ``x_before`` (B, N, or None without shaping) are the module x
-        before the step, ``tried`` (B, N) the modules that attempted a move, ``ended`` (B,) the
+        before the step, ``tried`` (B, N) the modules that attempted a move (needed, and then not
+        None, only under ``reward="local"``), ``ended`` (B,) the
         worlds whose round ended in this step (splits are counted at round ends)."""
         w, cfg = self.world, self.config
         n = w.modules
@@ -212,12 +231,13 @@ class LatticeBatch:
         team = cfg.progress_weight * (w.stats[:, K.S_SUM_X] - sum_x_before) / n
         if cfg.split_penalty:
             team = team - cfg.split_penalty * (components - 1) * ended
-        rewards = np.repeat(team[:, None], n, axis=1).astype(np.float64)
+        rewards = np.repeat(np.asarray(team, dtype=np.float64), n).reshape(w.batch, n)  # a fresh array
         if x_before is not None:
             x_after = w.pos[:, :, 0]
             if cfg.reward == "local":
                 step = (x_after - x_before).astype(np.float64)
                 rewards += cfg.progress_weight * (step - step.mean(axis=1, keepdims=True))
+                assert tried is not None, 'reward="local" needs the modules that tried to move'
                 rewards -= cfg.mover_split_penalty * (tried & split[:, None])
             if cfg.width_penalty:
                 growth = (x_after.max(axis=1) - x_after.min(axis=1)) - (

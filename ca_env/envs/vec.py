@@ -8,6 +8,7 @@ this class gets right (``shared/design/ecosystem.md``).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from typing import Any
 
@@ -37,18 +38,68 @@ class _NoInfo(dict):
 NO_INFO: dict[str, Any] = _NoInfo()
 
 
+class MaskRow(np.ndarray):
+    """One slot's action mask, (9S,) bool: a row of a :class:`MaskRows` table, and an ordinary
+    array in every other respect.
+
+    ``np.stack`` of a table's whole ``rows`` tuple (what sb3-contrib's ``get_action_masks``
+    does with ``env_method("action_masks")``) returns a copy of the table at C speed: numpy's
+    own ``np.stack`` would turn each of the num_envs rows into an array and expand it, in
+    Python, one by one. Any other call, or any other sequence, takes numpy's ordinary path."""
+
+    _table: MaskRows | None = None  # set on row 0 only: the table whose rows start with it
+
+    def __array_function__(self, func, types, args, kwargs):
+        if func is np.stack and args and not kwargs and len(args) == 1:
+            rows = args[0]
+            table = self._table
+            if table is not None and rows is table.rows:  # the table's own (immutable) tuple
+                return table.masks.copy()
+        return super().__array_function__(func, types, args, kwargs)
+
+
+class MaskRows:
+    """The action masks of num_envs slots as one (num_envs, 9S) bool array ``masks`` and as
+    ``rows``, a tuple of num_envs :class:`MaskRow` views of it (built once: 3200 views cost
+    about a millisecond, about what a step costs).
+
+    ``buffer`` (the same memory as (B, N, 9S) int8) is where the kernel writes the masks."""
+
+    def __init__(self, worlds: int, modules: int, num_actions: int) -> None:
+        self.buffer = np.zeros((worlds, modules, num_actions), dtype=np.int8)
+        self.masks = self.buffer.reshape(worlds * modules, num_actions).view(np.bool_)
+        self.rows: tuple[MaskRow, ...] = tuple(self.masks.view(MaskRow))
+        self.rows[0]._table = self
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"buffer": self.buffer}  # the rows are views: rebuilt, not pickled one by one
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(*state["buffer"].shape)  # type: ignore[misc]
+        self.buffer[:] = state["buffer"]
+
+    def held(self) -> bool:
+        """Whether anyone but this table holds the ``rows`` tuple (then it must not change)."""
+        return sys.getrefcount(self.rows) > 2  # this table's reference and getrefcount's own
+
+
 class LatticeVecEnv(VecEnv):
     """B lattice worlds as ``num_envs = B * N`` SB3 slots; slot ``b * N + i`` is module i of world b.
 
     * Observation per slot: the module's one-hot neighbourhood flattened, ``Box(0, 1, (C*k*k,), int8)``
       (the same numbers as the ParallelEnv's ``observation``, ``ravel()``-ed).
-    * Action per slot: ``Discrete(9 * num_states)``; ``action_masks()`` and
-      ``env_method("action_masks")`` give the (num_envs, 9S) bool legal masks as one array (row i
-      is slot i's mask, so it is also the per-slot sequence SB3's contract asks for), which
-      sb3-contrib's MaskablePPO stacks. Masked-out actions run as "stay".
-    * Observations, rewards and dones are arrays end to end; ``infos`` is the list SB3 requires,
-      one shared read-only empty dict for every slot whose world did not end (no per-slot work
-      on such steps), fresh dicts for the slots of worlds that ended.
+    * Action per slot: ``Discrete(9 * num_states)``; ``action_masks()`` gives the legal masks
+      as a fresh (num_envs, 9S) bool array. ``env_method("action_masks")`` gives the per-slot
+      sequence SB3's contract asks for: a tuple whose item i is slot i's (9S,) bool mask
+      (:class:`MaskRow`), and ``np.stack`` of it, which is how sb3-contrib's MaskablePPO
+      reads it, returns the (num_envs, 9S) array at C speed. The rows are views of the env's
+      mask table: the tuple keeps its masks while it is held (a step then writes to a fresh
+      table), but a row taken out of it and kept without the tuple shows the masks of later
+      steps; copy it to keep it. Masked-out actions run as "stay".
+    * Observations, rewards and dones are arrays end to end, fresh each step (nothing returned
+      is overwritten later); ``infos`` is the list SB3 requires, one shared read-only empty
+      dict for every slot whose world did not end (no per-slot work on such steps), fresh dicts
+      for the slots of worlds that ended.
     * Reward per slot: its world's team reward for the round (see the ParallelEnv docstring).
     * Episode ends: every world truncates at ``max_cycles`` rounds (all together, since they
       start together) and, with ``terminate_on_split``, terminates on its own when it splits.
@@ -86,12 +137,21 @@ class LatticeVecEnv(VecEnv):
         obs_space = spaces.Box(0, 1, (int(np.prod(self.config.obs_shape)),), dtype=np.int8)
         super().__init__(self.num_worlds * self.modules, obs_space, spaces.Discrete(self.config.num_actions))
         self._actions: np.ndarray | None = None
+        self._masks = MaskRows(self.num_worlds, self.modules, self.config.num_actions)
         self._observe()
 
     # ----------------------------------------------------------------- helpers
     def _observe(self) -> np.ndarray:
-        obs, self._mask, self._legal = self.lattice.observe()
+        obs, _, self._legal = self.lattice.observe(self._masks_to_write())
         return obs.reshape(self.num_envs, -1)
+
+    def _masks_to_write(self) -> np.ndarray:
+        """The (B, N, 9S) int8 buffer the next masks go to: the current table's, unless someone
+        still holds the rows ``env_method("action_masks")`` gave (then a fresh table, so what
+        they hold keeps the masks it was given)."""
+        if self._masks.held():
+            self._masks = MaskRows(self.num_worlds, self.modules, self.config.num_actions)
+        return self._masks.buffer
 
     def _slot_name(self, slot: int) -> str:
         return f"slot {slot} (world {slot // self.modules}, module_{slot % self.modules})"
@@ -143,7 +203,9 @@ class LatticeVecEnv(VecEnv):
         if self._actions is None:
             raise RuntimeError("step_wait() without step_async(); call step(actions)")
         lat, n = self.lattice, self.modules
-        obs, self._mask, self._legal, rewards, terminated, _ = lat.step(self._actions, self._legal)
+        obs, _, self._legal, rewards, terminated, _ = lat.step(
+            self._actions, self._legal, self._masks_to_write()
+        )
         obs = obs.reshape(self.num_envs, -1)
         self._actions = None
         truncated = (lat.steps >= self.max_cycles) & ~terminated
@@ -170,8 +232,8 @@ class LatticeVecEnv(VecEnv):
         )
 
     def action_masks(self) -> np.ndarray:
-        """(num_envs, 9S) bool: the legal actions of every slot now."""
-        return self._mask.reshape(self.num_envs, -1).view(np.bool_)  # 0/1 int8 read as bool, no copy
+        """(num_envs, 9S) bool: the legal actions of every slot now (a fresh array)."""
+        return self._masks.masks.copy()
 
     def close(self) -> None:
         self._painter.close()
@@ -184,9 +246,10 @@ class LatticeVecEnv(VecEnv):
         setattr(self, attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        if method_name == "action_masks":  # one array, not a list of rows (see the class docstring)
-            masks = self.action_masks()
-            return masks if indices is None else masks[list(self._get_indices(indices))]  # type: ignore[return-value]
+        if method_name == "action_masks":  # the rows of one table (see the class docstring)
+            if indices is None:
+                return self._masks.rows  # type: ignore[return-value]
+            return list(self.action_masks()[list(self._get_indices(indices))])
         idx = list(self._get_indices(indices))
         result = getattr(self, method_name)(*method_args, **method_kwargs)
         return [result for _ in idx]
