@@ -75,6 +75,7 @@ def main() -> None:
     parser.add_argument("--only", default=None, help="comma-separated rule-set names to keep")
     args = parser.parse_args()
     keep = None if args.only is None else set(args.only.split(","))
+    verify("five", "3x2")  # load the compiled search before the first timed row
     print(HEADER)
     for case in CASES:
         if keep is None or case[0] in keep:
