@@ -2,9 +2,11 @@
 
 For each task: the exported rule file on the compiled Simulator, one seed at a time (how the
 benchmark runs rule files); the network through :func:`ca_env.bench.protocol.evaluate_seeds`
-(all seeds of the cell in one PolicyRunner batch, decisions remembered per neighbourhood); and
-the network one seed at a time through :func:`~ca_env.bench.protocol.evaluate`. The rows of all
-three must agree (checked). Wall-clock and CPU seconds, after a warm-up; shared machine: noisy.
+(all seeds of the cell in one PolicyRunner batch, as ``ca-env bench run`` plays it: decisions
+remembered per neighbourhood, rounds compiled, the network asked only about windows never met);
+and the network one seed at a time through :func:`~ca_env.bench.protocol.evaluate`. The rows of
+all three must agree (checked). Wall-clock and CPU seconds, after a warm-up; shared machine:
+noisy. Target (issue 14): batched at most ``TARGET`` times the rules' wall time.
 
     python benchmarks/bench_eval.py [--checkpoint baselines/learned/mppo-spaced-shield-r1.zip]
         [--tasks flat-10x5 bumps-h2 mixed] [--json]
@@ -25,6 +27,8 @@ from ca_env.bench.suite import SUITES  # noqa: E402
 from ca_env.policies import make_policy  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the batched path may take at most this many times the exported rules' time
+TARGET = 3.0
 
 
 def _timed(fn):  # noqa: ANN001, ANN202
@@ -62,7 +66,14 @@ def main() -> None:
             "batched_over_rules_cpu": c_batch / c_rules,
             "rows_identical": same,
         }
-    meta = {"load_average": os.getloadavg(), "checkpoint": Path(args.checkpoint).name}
+    worst = max(r["batched_over_rules_wall"] for r in rows.values())
+    meta = {
+        "load_average": os.getloadavg(),
+        "checkpoint": Path(args.checkpoint).name,
+        "target_ratio": TARGET,
+        "worst_batched_over_rules_wall": worst,
+        "target_met": worst <= TARGET and all(r["rows_identical"] for r in rows.values()),
+    }
     if args.json:
         print(json.dumps({"tasks": rows, **meta}))
         return
@@ -75,6 +86,8 @@ def main() -> None:
             f"{r['network_one_seed_at_a_time_s'][1]:<7.2f}{r['batched_over_rules_wall']:>8.1f}x/"
             f"{r['batched_over_rules_cpu']:.1f}x  {'identical' if r['rows_identical'] else 'DIFFER'}"
         )
+    verdict = "met" if meta["target_met"] else "NOT met"
+    print(f"target batched/rules <= {TARGET:.0f}x (wall, rows identical): {verdict} (worst {worst:.1f}x)")
     print(f"load average {tuple(round(x, 2) for x in meta['load_average'])} (shared machine: noisy)")
 
 

@@ -36,3 +36,13 @@ def test_bench_env_runs_briefly_and_names_the_yardstick_it_measured() -> None:
     assert version is None or version.startswith("pursuit_v")
     if version != "pursuit_v5":
         assert isinstance(figures["pursuit_v5"], str)  # never a figure of another version
+
+
+def test_bench_eval_runs_briefly_and_checks_its_rows() -> None:
+    out = _run("benchmarks/bench_eval.py", "--tasks", "flat-3x2", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout.strip().splitlines()[-1])
+    row = report["tasks"]["flat-3x2"]
+    assert row["rows_identical"] is True and row["seeds"] == 3
+    assert row["batched_over_rules_wall"] == report["worst_batched_over_rules_wall"] > 0
+    assert report["target_ratio"] == 3.0 and isinstance(report["target_met"], bool)

@@ -109,3 +109,61 @@ def test_out_of_range_move_is_a_clear_error():
     run = PolicyRunner(_OutOfRange(), shape="3x2", seed=0)
     with pytest.raises(ValueError, match="chose move 9 for module"):
         run.run(1)
+
+
+class _PureRules(RulePolicy):
+    """A rule set marked pure: the runner plays its rounds on remembered decisions."""
+
+    pure = True
+
+
+@pytest.mark.parametrize("scheduler", ["round-robin", "async", "sync"])
+@pytest.mark.parametrize(("rules", "terrain", "shape"), [*CASES, ("twentytwo", "flat", "10x5")])  # states
+def test_remembered_decisions_reproduce_the_kernel_move_by_move(rules, terrain, shape, scheduler):
+    kwargs = dict(shape=shape, terrain=terrain, batch=3, seed=11, scheduler=scheduler, log_capacity=20_000)
+    sim = Simulator(load_rules(rules), **kwargs)
+    run = PolicyRunner(_PureRules(rules), **kwargs)
+    sim.run(150)
+    run.run(150)
+    for b in range(3):  # one turn at a time: the log is in schedule order as it stands
+        np.testing.assert_array_equal(_rule_log_as_directions_b(sim, b), run.logged_moves(b))
+    np.testing.assert_array_equal(sim.world.pos, run.world.pos)
+    np.testing.assert_array_equal(sim.world.state, run.world.state)
+    np.testing.assert_array_equal(sim.world.stats, run.world.stats)
+    np.testing.assert_array_equal(sim.rule_counts, run.rule_counts)
+
+
+class _Recording(RulePolicy):
+    """Pure rules that note every window they are asked about."""
+
+    pure = True
+
+    def __init__(self, rules):
+        super().__init__(rules)
+        self.asked: list[bytes] = []
+
+    def act(self, neighbourhoods, legal, rng):
+        for w, m in zip(neighbourhoods, legal, strict=True):
+            self.asked.append(w.tobytes() + int(m).to_bytes(2, "little"))
+        return super().act(neighbourhoods, legal, rng)
+
+
+@pytest.mark.parametrize("scheduler", ["round-robin", "async"])
+def test_a_pure_policy_is_asked_about_each_window_once(scheduler):
+    policy = _Recording("eight")
+    run = PolicyRunner(
+        policy, shape="6x3", terrain="bumps:x=12,h=2,w=2,gap=4,n=3", batch=3, seed=2, scheduler=scheduler
+    )
+    run.run(100)
+    assert len(policy.asked) == len(set(policy.asked)) == len(run._memo) > 0
+
+
+class _PureOutOfRange(_OutOfRange):
+    pure = True
+
+
+def test_out_of_range_move_of_a_remembered_policy_is_a_clear_error():
+    run = PolicyRunner(_PureOutOfRange(), shape="3x2", seed=0)
+    with pytest.raises(ValueError, match="chose move 9 for module"):
+        run.run(1)
+    assert len(run._memo) == 0  # nothing unchecked is remembered

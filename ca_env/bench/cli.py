@@ -61,7 +61,7 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
         "--backend",
         choices=("process", "ray"),
         default="process",
-        help="process: a local process pool (default); ray: one Ray task per cell (needs the ray extra)",
+        help="process: a local process pool (default); ray: one Ray task per cell, or per task for a policy that batches seeds (needs the ray extra)",
     )
     run.add_argument(
         "--address",

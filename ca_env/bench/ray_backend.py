@@ -1,4 +1,5 @@
-"""The benchmark past one machine: every (policy, task, seed) cell one Ray task.
+"""The benchmark past one machine: every (policy, task, seed) cell one Ray task (the cells of
+one (policy, task) one task for a policy that plays its seeds in one batch).
 
 ``ca-env bench run --backend ray`` starts a local Ray (all of this machine's CPUs) or, with
 ``--address ADDR``, joins a running cluster as it is (its nodes need ``ca_env`` installed at
@@ -27,7 +28,8 @@ DEFAULT_MAX_RETRIES = 1
 #: longest error text stored for a failed cell
 MAX_ERROR_CHARS = 4000
 
-CellFn = Callable[[Suite, Any], dict[str, Any]]
+#: what a task runs: a cell (or a unit of cells) -> its row (or rows)
+CellFn = Callable[[Suite, Any], Any]
 
 
 class RayUnavailableError(RuntimeError):
@@ -74,7 +76,7 @@ def _error_text(exc: BaseException) -> str:
 def run_cells(
     suite: Suite,
     cells: Sequence[Any],
-    finish: Callable[[dict[str, Any]], None],
+    finish: Callable[[Any], None],
     fail: Callable[[Any, str, int], None],
     cell_fn: CellFn,
     address: str | None = None,
@@ -84,9 +86,10 @@ def run_cells(
 ) -> int:
     """Evaluate ``cells`` (longest first, as given) as Ray tasks; returns how many failed.
 
-    ``finish(row)`` stores a finished cell's row and ``fail(cell, error, attempts)`` a cell that
-    failed ``max_retries + 1`` times; both run here, on the driver, one at a time.
-    ``cell_fn(suite, cell) -> row`` is what a task runs (:func:`ca_env.bench.runner.evaluate_cell`).
+    ``finish(result)`` stores what a finished task returned and ``fail(cell, error, attempts)`` a
+    cell that failed ``max_retries + 1`` times; both run here, on the driver, one at a time.
+    ``cell_fn(suite, cell) -> result`` is what a task runs (the runner hands it units of cells,
+    a unit's cells of one (policy, task) played in one batch, and gets their rows).
     """
     if max_retries < 0:
         raise ValueError(f"max_retries must be >= 0, got {max_retries}")

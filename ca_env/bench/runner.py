@@ -3,7 +3,10 @@
 
 Workers evaluate cells and return plain dicts; the parent alone writes SQLite, one committed
 row per finished cell, so killing the run at any moment keeps every finished cell and a rerun
-continues with the rest.
+continues with the rest. The cells of one (policy, task) whose policy plays seeds in one batch
+(:func:`ca_env.bench.protocol.batches_seeds`: deterministic policies that are not rule files,
+e.g. learned checkpoints) are claimed and evaluated together (:func:`evaluate_cells`), with
+the rows one-seed evaluation gives; rule files and sampled policies go one cell at a time.
 """
 
 from __future__ import annotations
@@ -24,7 +27,16 @@ from pathlib import Path
 from typing import Any
 
 from ca_env.bench.identity import canonical_spec
-from ca_env.bench.protocol import SCHEDULER, evaluate, policy_digest, resolve_policy, uses_fast_path
+from ca_env.bench.protocol import (
+    SCHEDULER,
+    Evaluation,
+    batches_seeds,
+    evaluate,
+    evaluate_seeds,
+    policy_digest,
+    resolve_policy,
+    uses_fast_path,
+)
 from ca_env.bench.store import ResultStore, claim_owner, keep_leases
 from ca_env.bench.suite import Suite
 from ca_env.core.world import parse_shape
@@ -99,6 +111,29 @@ def evaluate_cell(suite: Suite, cell: Cell) -> dict[str, Any]:
     start = time.perf_counter()
     policy = resolve_policy(cell.policy)
     result = evaluate(policy, task, cell.seed)
+    return _row(suite, cell, result, time.perf_counter() - start)
+
+
+def evaluate_cells(suite: Suite, cells: Sequence[Cell]) -> list[dict[str, Any]]:
+    """The rows of ``[evaluate_cell(suite, c) for c in cells]``, faster where it can be: cells of
+    one (policy, task) whose policy batches seeds are played in one batch (every seed at once,
+    :func:`~ca_env.bench.protocol.evaluate_seeds`, each row's ``wall_s`` an equal share of the
+    batch's time); any other cells one at a time."""
+    cells = list(cells)
+    if len(cells) <= 1 or len({(c.policy, c.task) for c in cells}) != 1:
+        return [evaluate_cell(suite, c) for c in cells]
+    task = suite.task(cells[0].task)
+    start = time.perf_counter()
+    policy = resolve_policy(cells[0].policy)
+    if not batches_seeds(policy):
+        return [evaluate_cell(suite, c) for c in cells]
+    results = evaluate_seeds(policy, task, [c.seed for c in cells])
+    share = (time.perf_counter() - start) / len(cells)
+    return [_row(suite, c, r, share) for c, r in zip(cells, results, strict=True)]
+
+
+def _row(suite: Suite, cell: Cell, result: Evaluation, wall_s: float) -> dict[str, Any]:
+    task = suite.task(cell.task)
     m = result.metrics
     return {
         "policy": cell.policy,
@@ -123,8 +158,18 @@ def evaluate_cell(suite: Suite, cell: Cell) -> dict[str, Any]:
         "moves": m.moves,
         "evaluator": result.evaluator,
         "scheduler": SCHEDULER,
-        "wall_s": time.perf_counter() - start,
+        "wall_s": wall_s,
     }
+
+
+def _unit_rows(
+    cell_fn: Callable[[Suite, Cell], dict[str, Any]], suite: Suite, unit: Sequence[Cell]
+) -> list[dict[str, Any]]:
+    """The rows of one unit of work: a batched group by :func:`evaluate_cells` when ``cell_fn``
+    is the default, otherwise ``cell_fn`` cell by cell (units then hold one cell)."""
+    if cell_fn is evaluate_cell:
+        return evaluate_cells(suite, unit)
+    return [cell_fn(suite, c) for c in unit]
 
 
 def plan_cells(
@@ -178,10 +223,12 @@ def run_suite(
     """Evaluate the cells not stored yet (or stored for another policy digest) and store them.
 
     ``backend``: "process" (a local process pool of ``workers``; a cell error aborts the run) or
-    "ray" (one Ray task per cell, local or on the cluster at ``address``; a cell that fails or
+    "ray" (one Ray task per unit, local or on the cluster at ``address``; a cell that fails or
     loses its worker is retried ``max_retries`` times, then recorded in the store's failures).
-    ``cell_fn`` evaluates one cell (tests substitute one that crashes). ``seeds``: only these
-    seeds of each task (a budget; the board marks the policy incomplete).
+    ``cell_fn`` evaluates one cell (tests substitute one that crashes). A unit of work is one
+    cell, or, with the default ``cell_fn``, the cells of one (policy, task) whose policy batches
+    seeds (:func:`evaluate_cells` plays them at once; their rows are written as it ends).
+    ``seeds``: only these seeds of each task (a budget; the board marks the policy incomplete).
     Concurrent runs on one database share the cells: each claims a cell in the store before it
     starts it (``lease_s``, renewed while it runs) and waits (polling every ``poll_s``) for the
     cells another live run holds, taking them over should that run die.
@@ -196,7 +243,11 @@ def run_suite(
     policies = list(dict.fromkeys(canonical_spec(p) for p in policies))
     digests = {p: policy_digest(p) for p in policies}
     # fail early on a bad spec, before any worker starts
-    compiled = {p: uses_fast_path(resolve_policy(p)) for p in policies}
+    resolved = {p: resolve_policy(p) for p in policies}
+    compiled = {p: uses_fast_path(policy) for p, policy in resolved.items()}
+    # the cells of one (policy, task) that batch seeds are one unit of work (claimed, evaluated
+    # and written together); a substituted cell_fn gets one cell a unit
+    batched = {p: cell_fn is evaluate_cell and batches_seeds(policy) for p, policy in resolved.items()}
     cells = plan_cells(suite, policies, tasks, seeds)
     stored = store.stored_cells(suite.version)
     todo = [c for c in cells if rerun or stored.get((c.policy, c.task, c.seed)) != digests[c.policy]]
@@ -213,18 +264,43 @@ def run_suite(
     done_since = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds") if rerun else None
     ordered = sorted(todo, key=lambda c: -_cost(suite, c, compiled[c.policy]))
     remaining = {(c.policy, c.task, c.seed): c for c in ordered}
+    units: dict[tuple[Any, ...], list[tuple[str, str, int]]] = {}
+    for key in remaining:
+        units.setdefault(key[:2] if batched[key[0]] else key, []).append(key)
+    unit_of = {key: unit for unit, keys in units.items() for key in keys}
     tally = {"evaluated": 0, "failed": 0, "by_other": 0}
 
-    def take(limit: int) -> list[Cell]:
-        claimed, done = store.claim(
-            suite.version, list(remaining), digests, owner, lease_s, limit, done_since
-        )
-        for key in done:
-            del remaining[key]
-            tally["by_other"] += 1
-            if bar is not None:
-                bar.update()
-        return [remaining.pop(key) for key in claimed]
+    def settle(keys: list[tuple[str, str, int]], by_other: bool) -> None:
+        """Take ``keys`` off the work left (claimed by this run, or stored by another)."""
+        for key in keys:
+            unit = unit_of[key]
+            units[unit].remove(key)
+            if not units[unit]:
+                del units[unit]
+            if by_other:
+                del remaining[key]
+                tally["by_other"] += 1
+                if bar is not None:
+                    bar.update()
+
+    def take(limit: int) -> list[list[Cell]]:
+        """Claim up to ``limit`` units: each unit's first open cell in one transaction, then the
+        rest of each unit claimed (whatever of it another live run does not hold)."""
+        heads = [keys[0] for keys in units.values()]
+        claimed, done = store.claim(suite.version, heads, digests, owner, lease_s, limit, done_since)
+        settle(done, by_other=True)
+        out = []
+        for head in claimed:
+            got = [head]
+            settle(got, by_other=False)
+            rest = list(units.get(unit_of[head], ()))
+            if rest:
+                more, done = store.claim(suite.version, rest, digests, owner, lease_s, len(rest), done_since)
+                settle(done, by_other=True)
+                settle(more, by_other=False)
+                got += more
+            out.append([remaining.pop(key) for key in got])
+        return out
 
     def finish(row: dict[str, Any]) -> None:
         row.update(common)
@@ -253,25 +329,33 @@ def run_suite(
         )
         tally["failed"] += 1
 
+    def finish_unit(rows: list[dict[str, Any]]) -> None:
+        for row in rows:
+            finish(row)
+        if bar is not None:
+            bar.update(len(rows))
+
+    def fail_unit(unit: list[Cell], error: str, attempts: int) -> None:
+        for cell in unit:
+            fail(cell, error, attempts)
+        if bar is not None:
+            bar.update(len(unit))
+
     stop_leases = keep_leases(store.path, owner, lease_s) if todo else None
     try:
         if backend == "ray":
             from ca_env.bench.ray_backend import run_cells
 
+            def unit_fn(suite: Suite, unit: list[Cell]) -> list[dict[str, Any]]:
+                return _unit_rows(cell_fn, suite, unit)
+
             while remaining:
-                batch = take(len(remaining))
+                batch = take(len(units))
                 if not batch:
                     time.sleep(poll_s)
                     continue
                 run_cells(
-                    suite,
-                    batch,
-                    finish,
-                    fail,
-                    cell_fn,
-                    address=address,
-                    max_retries=max_retries,
-                    on_done=bar.update if bar is not None else None,
+                    suite, batch, finish_unit, fail_unit, unit_fn, address=address, max_retries=max_retries
                 )
         elif workers <= 1 or len(todo) <= 1:
             while remaining:
@@ -279,9 +363,7 @@ def run_suite(
                 if not batch:
                     time.sleep(poll_s)
                     continue
-                finish(cell_fn(suite, batch[0]))
-                if bar is not None:
-                    bar.update()
+                finish_unit(_unit_rows(cell_fn, suite, batch[0]))
         else:
             with ProcessPoolExecutor(
                 max_workers=workers,
@@ -289,23 +371,21 @@ def run_suite(
                 initializer=_end_with_parent,
                 initargs=(os.getpid(),),
             ) as pool:
-                pending: dict[Any, Cell] = {}
+                pending: dict[Any, list[Cell]] = {}
                 try:
                     while remaining or pending:
-                        # keep each worker busy with one claimed cell, no more: a concurrent run
+                        # keep each worker busy with one claimed unit, no more: a concurrent run
                         # claims the rest
                         if remaining and len(pending) < workers:
-                            for cell in take(workers - len(pending)):
-                                pending[pool.submit(cell_fn, suite, cell)] = cell
+                            for unit in take(workers - len(pending)):
+                                pending[pool.submit(_unit_rows, cell_fn, suite, unit)] = unit
                         if not pending:
                             time.sleep(poll_s)
                             continue
                         done, _ = wait(list(pending), timeout=poll_s, return_when=FIRST_COMPLETED)
                         for fut in done:
                             del pending[fut]
-                            finish(fut.result())
-                            if bar is not None:
-                                bar.update()
+                            finish_unit(fut.result())
                 except BaseException:
                     for fut in pending:
                         fut.cancel()

@@ -12,6 +12,15 @@ the one-at-a-time result exactly (``tests/test_executor.py`` checks it against t
 rule kernel move by move). Most modules of a robot do not move in a given round, so a round
 takes a few passes. Deterministic policies give identical trajectories; a stochastic policy
 gets fresh draws for deferred turns (same distribution, different stream).
+
+A policy that declares itself deterministic and ``pure`` (its decision a function of the
+module's window alone: learned networks, lookup tables, stay) needs no speculation: its
+decisions are remembered per window (:class:`~ca_env.policies.memo.DecisionMemo`) and the round
+is played one turn at a time in compiled code (:func:`remembered_turns`), each turn looking its
+window up on the lattice as it is at that turn. Only a window never met goes back to Python; the
+policy is then asked at once about it and about every later turn's unknown window. Once the
+windows a robot meets are known, a round is one compiled call. Stateful policies (``pure`` is
+False, the default) and sampled ones keep the speculative passes.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ from ca_env.core.step import execute_actions
 from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape, WorldBatch
 from ca_env.policies.base import Policy
+from ca_env.policies.memo import DecisionMemo, memo_find, split_keys, unique_rows, window_key, window_keys
 from ca_env.policies.registry import make_policy
 
 
@@ -139,6 +149,87 @@ def speculative_pass(
 
 
 @nb.njit(parallel=True, cache=True)
+def remembered_turns(
+    cells,
+    pos,
+    state,
+    stats,
+    x0,
+    y0,
+    turns,
+    next_turn,
+    keys,
+    values,
+    radius,
+    log,
+    acted,
+    rnd,
+    async_conn,
+    rule_counts,
+    count_rules,
+    missed,
+    missed_module,
+    n_missed,
+):
+    """Play each world's turns from ``next_turn[b]`` on, one at a time, with remembered decisions.
+
+    A turn looks its module's window up in the memo (``keys``, ``values``) on the lattice as it
+    is at that turn, so this is the one-at-a-time round itself, with nothing speculative. At the
+    first window the memo lacks the world stops (``next_turn[b]`` is that turn) and writes into
+    ``missed[b, :n_missed[b]]`` the keys of that window and of every later turn's window, on the
+    current lattice, that the memo lacks (``missed_module``: whose window): the policy is then
+    asked about all of them at once, and the world goes on from where it stopped.
+    """
+    side = 2 * radius + 1
+    for b in nb.prange(turns.shape[0]):
+        wpos = np.empty((1, pos.shape[1], 3), dtype=np.int64)
+        stack = np.empty(pos.shape[1], dtype=np.int64)
+        key = np.empty(side * side + 2, dtype=np.uint8)
+        n_missed[b] = 0
+        t = next_turn[b]
+        while t < turns.shape[1]:
+            i = turns[b, t]
+            window_key(cells, pos, x0, y0, b, i, radius, key)
+            s = memo_find(keys, values, key)
+            if s < 0:
+                for u in range(t, turns.shape[1]):
+                    j = turns[b, u]
+                    out = missed[b, n_missed[b]]
+                    window_key(cells, pos, x0, y0, b, j, radius, out)
+                    if memo_find(keys, values, out) < 0:
+                        missed_module[b, n_missed[b]] = j
+                        n_missed[b] += 1
+                break
+            d = values[s, 0]
+            ns = values[s, 1]
+            if count_rules and values[s, 2] >= 0:
+                rule_counts[b, values[s, 2]] += 1
+            t += 1
+            if d == 0 and ns < 0:
+                continue
+            z = pos[b, i, 2]
+            gx = pos[b, i, 0] - x0[b]
+            gy = pos[b, i, 1] - y0
+            if d != 0 and not K.is_legal(cells, b, z, gx, gy, d):
+                stats[b, K.S_SKIPPED] += 1
+                d = 0
+                if ns < 0:
+                    continue
+            acted[b] += 1
+            K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, ns)
+            if async_conn and d != 0:
+                K.check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack)
+            n = stats[b, K.S_LOGGED]
+            if n < log.shape[1]:
+                log[b, n, 0] = rnd
+                log[b, n, 1] = t - 1
+                log[b, n, 2] = i
+                log[b, n, 3] = d
+                stats[b, K.S_LOGGED] = n + 1
+        next_turn[b] = t
+
+
+@nb.njit(parallel=True, cache=True)
 def finish_round(
     cells, pos, state, x0, y0, stats, tmap, tx0, ty0, rx, ry, check_conn, acted, deadlock_candidate
 ):
@@ -197,9 +288,10 @@ class PolicyRunner:
         self.rule_counts = np.zeros((batch, len(self.rule_names)), dtype=np.int64)
         self.log = np.zeros((batch, log_capacity, 4), dtype=np.int64)
         self.policy_calls = 0
-        #: decisions by neighbourhood (window bytes + legal mask), for pure deterministic policies
-        self._memo: dict[bytes, tuple[int, int, int]] | None = (
-            {} if self.policy.deterministic and self.policy.pure else None
+        #: decisions by neighbourhood (window + legal mask), for pure deterministic policies: their
+        #: rounds run compiled, and only windows never met go back to the policy
+        self._memo: DecisionMemo | None = (
+            DecisionMemo(self.policy.radius) if self.policy.deterministic and self.policy.pure else None
         )
         self._memo_rules = bool(self.rule_names)
         w = self.world
@@ -224,40 +316,38 @@ class PolicyRunner:
         legal = np.empty(len(b_idx), dtype=np.int64)
         gather_neighbourhoods(w.cells, w.pos, w.x0, w.y0, b_idx, i_idx, r, obs, legal)
         if self._memo is not None:
-            moves, new_states, rules = self._remembered(obs, legal)
+            moves, new_states, rules = self._remembered(obs, legal, i_idx)
         else:
             decision = self.policy.act(obs, legal, self.rng)
             self.policy_calls += 1
             moves, new_states, rules = decision.moves, decision.new_states, decision.rules
         return self._checked(b_idx, i_idx, moves, new_states, rules)
 
-    def _remembered(self, obs: np.ndarray, legal: np.ndarray):
+    def _remembered(self, obs: np.ndarray, legal: np.ndarray, i_idx: np.ndarray):
         """The decisions of a pure deterministic policy, asking it only about unseen windows."""
         memo = self._memo
         assert memo is not None
-        m = len(legal)
-        if m == 0:
-            return legal[:0], legal[:0], None
-        keys = np.concatenate([obs.reshape(m, -1), legal.astype("<u2").view(np.uint8).reshape(m, 2)], axis=1)
-        keys = np.ascontiguousarray(keys).view(np.dtype((np.void, keys.shape[1]))).ravel()
-        uniq, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-        found = [memo.get(u.tobytes()) for u in uniq]
-        new = [j for j, f in enumerate(found) if f is None]
-        if new:
-            at = first[new]
-            decision = self.policy.act(obs[at], legal[at], self.rng)
-            self.policy_calls += 1
-            d_rules = decision.rules
-            for q, j in enumerate(new):
-                found[j] = entry = (
-                    int(decision.moves[q]),
-                    int(decision.new_states[q]),
-                    -1 if d_rules is None else int(d_rules[q]),
-                )
-                memo[uniq[j].tobytes()] = entry
-        table = np.array(found, dtype=np.int64).reshape(len(uniq), 3)[inverse.ravel()]
-        rules = table[:, 2] if self._memo_rules else None
-        return table[:, 0], table[:, 1], rules
+        keys = window_keys(obs, legal)
+        values, found = memo.find(keys)
+        if not found.all():
+            self._learn(keys[~found], i_idx[~found])
+            values, found = memo.find(keys)
+        rules = values[:, 2] if self._memo_rules else None
+        return values[:, 0], values[:, 1], rules
+
+    def _learn(self, keys: np.ndarray, modules: np.ndarray) -> None:
+        """Ask the policy about the distinct windows among ``keys`` (of ``modules``, for errors)
+        and remember its checked answers."""
+        memo = self._memo
+        assert memo is not None
+        keys, first = unique_rows(keys)
+        obs, legal = split_keys(keys, self.policy.radius)
+        decision = self.policy.act(obs, legal, self.rng)
+        self.policy_calls += 1
+        modules = modules[first]
+        moves, new_states, _ = self._checked(modules, modules, decision.moves, decision.new_states, None)
+        rules = np.full(len(keys), -1, dtype=np.int64) if decision.rules is None else decision.rules
+        memo.insert(keys, np.stack([moves, new_states, np.asarray(rules, dtype=np.int64)], axis=1))
 
     def _checked(self, b_idx: np.ndarray, i_idx: np.ndarray, moves, new_states, rules):
         """Validate a policy's answer for the modules (b_idx, i_idx)."""
@@ -309,23 +399,10 @@ class PolicyRunner:
         else:
             turns = np.empty((batch, n), dtype=np.int64)
             draw_turns(w.rng, n, SCHEDULERS[self.scheduler], turns)
-            done = np.zeros((batch, n), dtype=np.bool_)
-            decision_at = np.zeros((batch, n), dtype=np.int64)
-            seen = np.zeros((batch, n), dtype=np.int64)
-            while True:
-                wb, wt = np.nonzero(~done)
-                if len(wb) == 0:
-                    break
-                decision_at[wb, wt] = np.arange(len(wb))
-                moves, new_states, rules = self._decide(wb, turns[wb, wt])
-                executed = np.zeros(len(wb), dtype=np.bool_)
-                self._pass_id += 1
-                speculative_pass(
-                    w.cells, w.pos, w.state, w.stats, w.x0, w.y0, turns, done, decision_at, moves, new_states,
-                    self.policy.radius, self._stamp, self._pass_id, seen, self.log, acted, rnd, executed,
-                    self.check_connectivity and self.scheduler == "async",
-                )  # fmt: skip
-                self._count_rules(wb, rules, executed)
+            if self._memo is not None:
+                self._remembered_round(turns, acted, rnd)
+            else:
+                self._speculative_round(turns, acted, rnd)
             # a round in which nobody acted is a deadlock only for a deterministic policy
             # (a sampled one may still act next round on the same lattice)
             candidate = np.full(batch, self.policy.deterministic, dtype=np.bool_)
@@ -338,6 +415,49 @@ class PolicyRunner:
         if w.handle_growth():
             self._stamp = np.full(w.cells.shape, -1, dtype=np.int64)
 
+    def _remembered_round(self, turns: np.ndarray, acted: np.ndarray, rnd: int) -> None:
+        """The round's turns one at a time in compiled code, on remembered decisions; the policy
+        is asked only about the windows met for the first time (all of a stop's at once)."""
+        w, memo = self.world, self._memo
+        assert memo is not None
+        batch, n = turns.shape
+        next_turn = np.zeros(batch, dtype=np.int64)
+        missed = np.empty((batch, n, memo.key_size), dtype=np.uint8)
+        missed_module = np.empty((batch, n), dtype=np.int64)
+        n_missed = np.zeros(batch, dtype=np.int64)
+        while True:
+            remembered_turns(
+                w.cells, w.pos, w.state, w.stats, w.x0, w.y0, turns, next_turn, memo.keys, memo.values,
+                self.policy.radius, self.log, acted, rnd, self.check_connectivity and self.scheduler == "async",
+                self.rule_counts, self._memo_rules, missed, missed_module, n_missed,
+            )  # fmt: skip
+            if not n_missed.any():
+                return
+            at = np.arange(n)[None, :] < n_missed[:, None]
+            self._learn(missed[at], missed_module[at])
+
+    def _speculative_round(self, turns: np.ndarray, acted: np.ndarray, rnd: int) -> None:
+        """The round's turns by speculative passes: every remaining turn decided in one call."""
+        w = self.world
+        batch, n = turns.shape
+        done = np.zeros((batch, n), dtype=np.bool_)
+        decision_at = np.zeros((batch, n), dtype=np.int64)
+        seen = np.zeros((batch, n), dtype=np.int64)
+        while True:
+            wb, wt = np.nonzero(~done)
+            if len(wb) == 0:
+                break
+            decision_at[wb, wt] = np.arange(len(wb))
+            moves, new_states, rules = self._decide(wb, turns[wb, wt])
+            executed = np.zeros(len(wb), dtype=np.bool_)
+            self._pass_id += 1
+            speculative_pass(
+                    w.cells, w.pos, w.state, w.stats, w.x0, w.y0, turns, done, decision_at, moves, new_states,
+                    self.policy.radius, self._stamp, self._pass_id, seen, self.log, acted, rnd, executed,
+                    self.check_connectivity and self.scheduler == "async",
+                )  # fmt: skip
+            self._count_rules(wb, rules, executed)
+
     def _nothing_applies(self) -> np.ndarray:
         """Per world: would no module act if asked now? (Only asked of deterministic policies.)"""
         w = self.world
@@ -345,12 +465,16 @@ class PolicyRunner:
             return np.zeros(w.batch, dtype=np.bool_)
         b_idx = np.repeat(np.arange(w.batch), w.modules)
         i_idx = np.tile(np.arange(w.modules), w.batch)
-        r = self.policy.radius
-        obs = np.empty((len(b_idx), 2 * r + 1, 2 * r + 1), dtype=np.uint8)
-        legal = np.empty(len(b_idx), dtype=np.int64)
-        gather_neighbourhoods(w.cells, w.pos, w.x0, w.y0, b_idx, i_idx, r, obs, legal)
-        d = self.policy.act(obs, legal, self.rng)
-        acts = ((np.asarray(d.moves) != 0) | (np.asarray(d.new_states) >= 0)).reshape(w.batch, w.modules)
+        if self._memo is not None:
+            moves, new_states, _ = self._decide(b_idx, i_idx)
+        else:
+            r = self.policy.radius
+            obs = np.empty((len(b_idx), 2 * r + 1, 2 * r + 1), dtype=np.uint8)
+            legal = np.empty(len(b_idx), dtype=np.int64)
+            gather_neighbourhoods(w.cells, w.pos, w.x0, w.y0, b_idx, i_idx, r, obs, legal)
+            d = self.policy.act(obs, legal, self.rng)
+            moves, new_states = np.asarray(d.moves), np.asarray(d.new_states)
+        acts = ((moves != 0) | (new_states >= 0)).reshape(w.batch, w.modules)
         return ~acts.any(axis=1)
 
     def logged_moves(self, b: int = 0) -> np.ndarray:
