@@ -15,16 +15,18 @@ $(STAMP): pyproject.toml constraints.txt
 
 # Policies of the board. FAST run on the compiled simulator (the learned spaced controller
 # through its exported rule file, the evolved lookup tables as the rule files they are) plus "stay": `make run` evaluates them afresh. SLOW go through
-# the exact Python executor (seconds to minutes a cell): their rows come from the committed database when
-# their policy is unchanged (digest), else they are evaluated; the switcher and the sampled
-# checkpoint run on a budget (seeds/tasks below), which the board states.
+# the exact Python executor: their rows come from the committed database when their policy is
+# unchanged (digest), else they are evaluated. Deterministic, pure policies (the switcher, the
+# spaced checkpoint) play their rounds compiled from remembered decisions, every seed of a task at
+# once (seconds a task); the sampled checkpoint cannot (seconds to minutes a cell) and runs on a
+# budget (tasks below), which the board states.
 FAST := --policy five --policy eight --policy twentytwo --policy stay \
 	--policy baselines/learned/mppo-spaced-shield-r1.rules \
 	--policy baselines/learned/evolved-shield-s1.rules --policy baselines/learned/evolved-steady-s2.rules
 SLOW := "--policy random" \
-	"--policy switch --seeds 0 1 2" \
+	"--policy switch" \
 	"--policy baselines/learned/mppo-sync-shield-r1.zip --tasks flat-3x2 flat-10x5" \
-	"--policy baselines/learned/mppo-spaced-shield-r1.zip --tasks flat-3x2 flat-10x5 --seeds 0 1"
+	"--policy baselines/learned/mppo-spaced-shield-r1.zip"
 RUN_DB := out/leaderboard/results.sqlite
 BENCH = OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/ca-env bench
 

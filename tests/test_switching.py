@@ -180,3 +180,25 @@ def test_stacked_layers_over_bumps_stay_together():
     for seed in task.seeds:
         m = evaluate(SwitchingPolicy(), task, seed).metrics
         assert m.splits == 0 and m.passed, (seed, m)
+
+
+class _Unremembered(SwitchingPolicy):
+    """The switcher asked afresh about every window (the runner's speculative passes)."""
+
+    pure = False
+
+
+@pytest.mark.parametrize("terrain", ["bumps:x=8,h=2,w=2,gap=4,n=2", "step:x=8,h=2"])
+def test_remembered_decisions_change_nothing(terrain):
+    """``pure = True`` lets PolicyRunner play rounds from remembered decisions: positions,
+    states and statistics are those of asking the policy about every window."""
+    runs = []
+    for policy in (SwitchingPolicy(), _Unremembered()):
+        runner = PolicyRunner(policy, shape="6x3", terrain=terrain, batch=4, seed=2)
+        runner.run(250)
+        runs.append(runner)
+    fast, slow = runs
+    assert (fast.world.stats[:, K.S_MOVES] > 100).all() and (fast.world.stats[:, K.S_STATE_CHANGES] > 0).all()
+    np.testing.assert_array_equal(fast.world.pos, slow.world.pos)
+    np.testing.assert_array_equal(fast.world.state, slow.world.state)
+    np.testing.assert_array_equal(fast.world.stats, slow.world.stats)

@@ -118,6 +118,7 @@ class SwitchingPolicy(Policy):
     radius = 2
     initial_state = 0
     num_states = 3
+    pure = True  # act reads only its arguments: PolicyRunner may remember decisions
 
     def __init__(self) -> None:
         self.eight = RulePolicy(load_rules("eight"))
