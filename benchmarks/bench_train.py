@@ -1,6 +1,6 @@
 """Agent-steps per second of training, learning included: bare env, SB3 MaskablePPO, torch_ppo.
 
-    .venv/bin/python benchmarks/bench_train.py [--cycles 2] [--threads 2] [--json]
+    .venv/bin/python benchmarks/bench_train.py [--cycles 2] [--threads 1] [--json]
 
 One config for all three: 10x5 robot on flat ground, 64 worlds (3,200 module slots), r=1
 observations, the local shield, team reward, rollouts of 32 steps (102,400 agent-steps), 4
@@ -10,7 +10,8 @@ defaults). Each learner runs one warm-up rollout/update cycle, then ``--cycles``
 * ``bare_env``: ``LatticeBatch.step`` with random legal actions, no learner (the ceiling).
 * ``sb3_maskable_ppo``: ``MaskablePPO.learn`` over the SB3 VecEnv (``train/maskable_ppo.py``'s path).
 * ``torch_ppo``: ``train/torch_ppo.py``'s ``Trainer.cycle`` (rollout + update) over the
-  LatticeBatch arrays; ``torch_ppo_all_rows`` the same with ``--no-drop-forced`` (the update
+  LatticeBatch arrays: the rollout samples from per-window tables of logits (no torch per step),
+  the update runs the networks on the rollout's distinct windows with losses summed per group; ``torch_ppo_all_rows`` the same with ``--no-drop-forced`` (the update
   also runs over agent-steps that have a single legal action).
 
 torch runs on ``--threads`` intra-op threads (``torch.set_num_threads``); numba on the calling
@@ -104,7 +105,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cycles", type=int, default=2, help="timed rollout/update cycles per learner")
     ap.add_argument("--seconds", type=float, default=3.0, help="seconds of the bare env run")
-    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (1, the trainers' default: the update's tensors are a few hundred rows, too small to split)",
+    )
     ap.add_argument("--skip-sb3", action="store_true", help="leave out SB3 (slowest)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args()

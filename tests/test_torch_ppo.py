@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import sys
 from pathlib import Path
 
@@ -41,16 +42,113 @@ def test_distinct_rows_round_trip():
         assert len(first) == len(np.unique(obs, axis=0))
 
 
-def test_dedup_is_exact():
-    """Running the MLPs on distinct rows and gathering gives the same update as on every row."""
+def test_window_codes_are_the_cells_in_mixed_radix():
+    """A window's code is its cell categories (free 0, obstacle 1, module in state s 2 + s) as
+    digits: distinct windows, distinct codes; r=2 windows are too many to tabulate."""
+    from ca_env.core.observe import one_hot
+
+    rng = np.random.default_rng(1)
+    for num_states in (1, 2):
+        cats = rng.integers(0, 2 + num_states, size=(4000, 3, 3)).astype(np.uint8)
+        obs = one_hot(cats, num_states).reshape(len(cats), -1)
+        weights, size = torch_ppo.code_weights(one_hot(cats[:1], num_states).shape[1:])
+        codes = np.empty(len(obs), dtype=np.int64)
+        torch_ppo.window_codes(obs, weights, codes)
+        radix = 2 + num_states
+        assert size == radix**9
+        assert np.array_equal(codes, cats.reshape(len(cats), -1).astype(np.int64) @ radix ** np.arange(9))
+    assert torch_ppo.code_weights((3, 5, 5)) is None
+
+
+def test_sampler_draws_the_masked_softmax():
+    rng = np.random.default_rng(2)
+    logits = rng.normal(size=(3, 9)).astype(np.float32)
+    values = np.array([0.5, -1.0, 2.0], dtype=np.float32)
+    m = 60000
+    index = np.repeat(np.arange(3), m // 3)
+    mask = np.zeros((m, 9), dtype=np.int8)
+    mask[:, 0] = 1
+    mask[index == 0, 3] = mask[index == 0, 7] = 1  # window 0: three legal actions
+    mask[index == 1] = 1  # window 1: all nine; window 2: "stay" only (forced)
+    act, bits = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
+    logp, val = np.empty(m, dtype=np.float32), np.empty(m, dtype=np.float32)
+    torch_ppo.sample_actions(index, mask, logits, values, rng.random(m), act, logp, val, bits)
+    assert (mask[np.arange(m), act] == 1).all()
+    assert np.array_equal(val, values[index])
+    assert np.array_equal(bits, mask.astype(np.int64) @ (1 << np.arange(9)))
+    for w in (0, 1):
+        legal = mask[index == w][0] == 1
+        p = np.where(legal, np.exp(logits[w] - logits[w][legal].max()), 0.0)
+        p /= p.sum()
+        freq = np.bincount(act[index == w], minlength=9) / (m // 3)
+        assert np.abs(freq - p).max() < 0.015
+        rows = index == w
+        assert np.allclose(logp[rows], np.log(p[act[rows]]), atol=1e-5)
+    assert (act[index == 2] == 0).all() and (logp[index == 2] == 0).all()
+
+
+def _snapshot(tr):
+    return (copy.deepcopy(tr.agent.state_dict()), copy.deepcopy(tr.optim.state_dict()),
+            copy.deepcopy(tr.rng.bit_generator.state))  # fmt: skip
+
+
+def _restore(tr, snap):
+    tr.agent.load_state_dict(snap[0])
+    tr.optim.load_state_dict(copy.deepcopy(snap[1]))  # it adopts the step tensors, not copies
+    tr.rng.bit_generator.state = snap[2]
+
+
+@pytest.mark.parametrize("obs_range, num_states", [(1, 1), (1, 2), (2, 1)])
+def test_grouped_update_is_the_per_row_update(obs_range, num_states):
+    """The update over grouped rows (window codes at r=1, distinct observations otherwise) moves
+    the networks as the textbook per-row losses do, from the same rollout and minibatches."""
+    tr = torch_ppo.Trainer(_cfg(Path("."), obs_range=obs_range, num_states=num_states, n_epochs=2))
+    assert (tr.weights is not None) == (obs_range == 1)
+    tr.cycle()
+    tr.collect()
+    snap = _snapshot(tr)
     results = []
     for dedup in (True, False):
-        tr = torch_ppo.Trainer(_cfg(Path("."), dedup=dedup, n_epochs=1))
-        tr.collect()
-        tr.update()
-        results.append([p.detach().clone() for p in tr.agent.parameters()])
-    for a, b in zip(*results, strict=True):
-        assert torch.allclose(a, b, atol=1e-5)
+        _restore(tr, snap)
+        tr.cfg.dedup = dedup
+        stats = tr.update()
+        results.append(([p.detach().clone() for p in tr.agent.parameters()], stats))
+    (grouped, s1), (rows, s2) = results
+    for a, b in zip(grouped, rows, strict=True):
+        assert torch.allclose(a, b, atol=2e-5)
+    for key in ("pg_loss", "v_loss", "entropy", "clipfrac", "approx_kl"):
+        assert s1[key] == pytest.approx(s2[key], rel=1e-3, abs=1e-6), key
+
+
+def test_group_losses_equal_row_losses_and_their_gradients():
+    tr = torch_ppo.Trainer(_cfg(Path("."), n_epochs=1))
+    tr.cycle()  # a policy a little away from its initialisation
+    tr.collect()
+    batch = tr.batch()
+    groups = torch_ppo.Groups(batch, tr.code_rows)
+    assert groups.windows < len(batch.act) // 4  # few distinct windows: the point of grouping
+    rng = np.random.default_rng(3)
+    pi = np.flatnonzero((batch.bits & (batch.bits - 1)) != 0)
+    rows_pi = pi[rng.permutation(len(pi))[: 4 * (len(pi) // 4)]].reshape(4, -1)
+    rows_v = rng.permutation(len(batch.act)).reshape(4, -1)
+    sums = groups.sums(batch, rows_pi, rows_v)
+    for k in range(4):
+        outs = []
+        for losses in (torch_ppo.group_losses(tr.agent, groups, sums, k, 0.2),
+                       torch_ppo.row_losses(tr.agent, batch, rows_pi[k], rows_v[k], 0.2)):  # fmt: skip
+            tr.agent.zero_grad()
+            pg, ent, v, clip, kl = losses
+            (pg - 0.01 * ent + 0.5 * v).backward()
+            outs.append(
+                (
+                    [float(x.detach()) if torch.is_tensor(x) else x for x in losses],
+                    [p.grad.clone() for p in tr.agent.parameters()],
+                )
+            )
+        (vals_g, grads_g), (vals_r, grads_r) = outs
+        assert vals_g == pytest.approx(vals_r, rel=1e-4, abs=1e-6)
+        for a, b in zip(grads_g, grads_r, strict=True):
+            assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
 
 
 def test_short_run_learns_and_loads_as_policy(tmp_path):

@@ -1,10 +1,18 @@
 """Torch-native PPO with action masks over the batched env's arrays (cleanrl style, one file).
 
 One policy is shared by every module of every world. The rollout reads
-:class:`ca_env.envs.batched.LatticeBatch` directly: each step's observations (B, N, C, k, k) int8
-become one (B*N, C*k*k) float32 tensor in one numpy op, the masks one bool tensor, the logits
-of masked actions -inf; rewards (B, N) and episode ends (B,) stay arrays. No per-slot Python, no
-list of info dicts. Then GAE, the clipped PPO objective and an entropy bonus, minibatched.
+:class:`ca_env.envs.batched.LatticeBatch` directly: rewards (B, N), episode ends (B,),
+observations (B, N, C, k, k) int8 and masks stay arrays; no per-slot Python, no list of info
+dicts. Then GAE, the clipped PPO objective and an entropy bonus, minibatched.
+
+An r=1 window takes one of 3^9 values (4^9 with a state bit), so the rollout runs no torch per
+step: a window's exact code (its cells as mixed-radix digits) indexes tables of the actor's
+logits and the critic's values, filled once per rollout (for the windows the last one used, and
+on first sight for others), and one numba kernel samples every module's masked action from
+them. The update runs the networks once per gradient step on the rollout's distinct windows
+(a few hundred) and sums the losses per (window, mask, action) group: exact, tested against the
+textbook per-row losses (``--no-dedup``). Wider windows (r >= 2) run the networks on each step's
+distinct observations.
 
 The MDP is the env's (``schedule``, ``shield``, reward shaping are env options, set by the same
 flags as ``train/maskable_ppo.py``). Worlds truncate at ``--max-cycles`` steps (bootstrapped from
@@ -36,6 +44,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numba as nb
 import numpy as np
 
 try:
@@ -127,45 +136,229 @@ def distinct(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return first, inverse.reshape(-1)
 
 
+#: the largest window code space tabulated densely (r=1: 3^9 windows stateless, 4^9 with a state bit)
+MAX_CODES = 1 << 20
+
+
+def code_weights(obs_shape: tuple[int, ...]) -> tuple[np.ndarray, int] | None:
+    """(w, size): ``obs_row @ w`` is the window's exact code in [0, size), a mixed-radix number
+    over its cells (free 0, obstacle 1, module in state s 2 + s); None when size > MAX_CODES."""
+    from ca_env.core.observe import BASE_CHANNELS, CH_MODULE, CH_OBSTACLE
+
+    channels, cells = obs_shape[0], int(np.prod(obs_shape[1:]))
+    nbits = channels - BASE_CHANNELS
+    radix = 2 + (1 << nbits)
+    if radix**cells > MAX_CODES:
+        return None
+    place = radix ** np.arange(cells, dtype=np.int64)
+    w = np.zeros((channels, cells), dtype=np.int64)
+    w[CH_OBSTACLE] = place
+    w[CH_MODULE] = 2 * place
+    for j in range(nbits):
+        w[BASE_CHANNELS + j] = (1 << j) * place
+    return w.reshape(-1), int(radix**cells)
+
+
+@nb.njit(cache=True)
+def window_codes(obs, weights, out):  # pragma: no cover - numba
+    """``out[i] = obs[i] @ weights`` for (M, D) int8 rows."""
+    for i in range(obs.shape[0]):
+        c = 0
+        for j in range(obs.shape[1]):
+            c += obs[i, j] * weights[j]
+        out[i] = c
+
+
+@nb.njit(cache=True)
+def sample_actions(index, mask, logits, values, u, act, logp, val, bits):  # pragma: no cover - numba
+    """Row i samples from softmax(``logits[index[i]]``) over its legal actions (``mask[i]``) by
+    the inverse CDF at ``u[i]``; writes the action, its log-probability, ``values[index[i]]`` and
+    the mask as bits. A row with one legal action takes it with log-probability 0."""
+    n_act = mask.shape[1]
+    for i in range(mask.shape[0]):
+        c = index[i]
+        top, n, last, b = -np.inf, 0, 0, 0
+        for a in range(n_act):
+            if mask[i, a]:
+                n += 1
+                last = a
+                b |= 1 << a
+                if logits[c, a] > top:
+                    top = logits[c, a]
+        bits[i] = b
+        val[i] = values[c]
+        if n <= 1:
+            act[i] = last
+            logp[i] = 0.0
+            continue
+        total = 0.0
+        for a in range(n_act):
+            if mask[i, a]:
+                total += np.exp(np.float64(logits[c, a]) - top)
+        target, acc, chosen = u[i] * total, 0.0, last
+        for a in range(n_act):
+            if mask[i, a]:
+                acc += np.exp(np.float64(logits[c, a]) - top)
+                if acc > target:
+                    chosen = a
+                    break
+        act[i] = chosen
+        logp[i] = np.float64(logits[c, chosen]) - top - np.log(total)
+
+
 def masked_logits(logits, mask):
     import torch
 
     return logits.masked_fill(~mask, -torch.inf)
 
 
-class Groups:
-    """A rollout's rows grouped once: distinct observations (``table``, float32) and distinct
-    (observation, mask, action) triples, with each row's index into both."""
+def dense_inverse(key: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(one row per distinct key, inverse: row -> its distinct key, in key order) of int keys in
+    [0, size), by a pass over a dense table instead of a sort."""
+    remap = np.zeros(size, dtype=np.int64)
+    remap[key] = 1
+    uniq = np.flatnonzero(remap)
+    remap[uniq] = np.arange(len(uniq))
+    inverse = remap[key]
+    rep = np.empty(len(uniq), dtype=np.int64)
+    rep[inverse] = np.arange(len(key))
+    return rep, inverse
 
-    def __init__(self, obs, mask, act, logp_old) -> None:
+
+def small_inverse(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dense_inverse` when the keys are small enough for a dense table, else a sort."""
+    size = int(key.max()) + 1 if len(key) else 1
+    if size <= 4 * len(key) + (1 << 16):
+        return dense_inverse(key, size)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1)
+
+
+@dataclass
+class Batch:
+    """A rollout flattened to rows (R = n_steps * modules): numpy arrays; ``codes`` is None
+    when windows have no dense code (r >= 2)."""
+
+    obs: np.ndarray  # (R, D) int8
+    codes: np.ndarray | None  # (R,) int64
+    mask: np.ndarray  # (R, A) bool
+    bits: np.ndarray  # (R,) int64, the mask as bits
+    act: np.ndarray  # (R,) int64
+    logp_old: np.ndarray  # (R,) float32
+    adv: np.ndarray  # (R,) float32
+    ret: np.ndarray  # (R,) float32
+
+
+class Groups:
+    """A rollout's rows grouped once: distinct windows (``table``, float32, the networks' only
+    input) and distinct (window, mask, action) triples, with each row's index into both. Rows of
+    one triple share logits, the old log-probability (same policy, same window) and so the ratio."""
+
+    def __init__(self, batch: Batch, code_rows: np.ndarray | None = None) -> None:
         import torch
 
-        first, inverse = distinct(obs.numpy())
-        self.table = obs[torch.from_numpy(first)].float()
-        self.row_obs = torch.from_numpy(inverse)
-        bits = mask.numpy().astype(np.int64) @ (np.int64(1) << np.arange(mask.shape[1], dtype=np.int64))
-        n_act = mask.shape[1]
-        key = (inverse.astype(np.int64) << np.int64(n_act)) | bits
-        key = key * n_act + act.numpy()
-        _, gfirst, ginv = np.unique(key, return_index=True, return_inverse=True)
-        gfirst_t = torch.from_numpy(gfirst)
+        if batch.codes is not None and code_rows is not None:
+            first, self.row_obs = small_inverse(batch.codes)
+            rows = code_rows[batch.codes[first]]
+        else:
+            first, self.row_obs = distinct(batch.obs)
+            rows = batch.obs[first]
+        self.windows = len(first)
+        self.table = torch.from_numpy(rows).float()
+        n_act = batch.mask.shape[1]
+        mfirst, mask_id = small_inverse(batch.bits)
+        key = (self.row_obs * len(mfirst) + mask_id) * n_act + batch.act
+        gfirst, self.row_group = small_inverse(key)
         self.size = len(gfirst)
-        self.row_group = torch.from_numpy(ginv.reshape(-1))
-        self.obs_of = self.row_obs[gfirst_t]
-        self.mask = mask[gfirst_t]
-        self.act = act[gfirst_t]
-        self.logp_old = logp_old[gfirst_t]
+        self.obs_of = torch.from_numpy(self.row_obs[gfirst])
+        self.mask = torch.from_numpy(batch.mask[gfirst])
+        self.bias = torch.zeros(self.mask.shape).masked_fill_(~self.mask, -1e9)
+        self.act = torch.from_numpy(batch.act[gfirst])
+        self.logp_old = torch.from_numpy(batch.logp_old[gfirst])
+
+    def sums(self, batch: Batch, rows_pi: np.ndarray, rows_v: np.ndarray) -> tuple:
+        """For every minibatch of an epoch at once ((n_mb, rows) index arrays): per group the sums
+        of the minibatch-normalised positive and negative advantages and the row count, per window
+        the count and sum of the returns, per minibatch the sum of squared returns."""
+        import torch
+
+        n_mb, g, u = rows_pi.shape[0], self.size, self.windows
+        a = batch.adv[rows_pi].astype(np.float64)
+        a = (a - a.mean(1, keepdims=True)) / (a.std(1, ddof=1, keepdims=True) + 1e-8)
+        key = (np.arange(n_mb)[:, None] * g + self.row_group[rows_pi]).reshape(-1)
+        pos = np.bincount(key, np.maximum(a, 0.0).reshape(-1), n_mb * g)
+        neg = np.bincount(key, np.minimum(a, 0.0).reshape(-1), n_mb * g)
+        cnt = np.bincount(key, minlength=n_mb * g)
+        vkey = (np.arange(n_mb)[:, None] * u + self.row_obs[rows_v]).reshape(-1)
+        r = batch.ret[rows_v].astype(np.float64)
+        nv = np.bincount(vkey, minlength=n_mb * u)
+        sv = np.bincount(vkey, r.reshape(-1), n_mb * u)
+
+        def t(x: np.ndarray, width: int):
+            return torch.from_numpy(x.astype(np.float32).reshape(n_mb, width))
+
+        return (t(pos, g), t(neg, g), t(cnt, g), t(nv, u), t(sv, u), (r * r).sum(1),
+                rows_pi.shape[1], rows_v.shape[1])  # fmt: skip
+
+
+def row_losses(agent, batch: Batch, i: np.ndarray, j: np.ndarray, eps: float):
+    """The textbook per-row losses of one minibatch (policy rows ``i``, value rows ``j``):
+    (clipped policy loss, entropy, value loss) tensors, (clip fraction, approximate KL) floats."""
+    import torch
+
+    obs, mask = torch.from_numpy(batch.obs[i]).float(), torch.from_numpy(batch.mask[i])
+    act = torch.from_numpy(batch.act[i])
+    logp_all = torch.log_softmax(masked_logits(agent.actor(obs), mask), 1)
+    ratio = torch.exp(logp_all.gather(1, act[:, None]).squeeze(1) - torch.from_numpy(batch.logp_old[i]))
+    a = torch.from_numpy(batch.adv[i])
+    a = (a - a.mean()) / (a.std() + 1e-8)
+    pg = torch.max(-a * ratio, -a * ratio.clamp(1 - eps, 1 + eps)).mean()
+    ent = -(logp_all.exp() * logp_all.masked_fill(~mask, 0.0)).sum(1).mean()
+    v = agent.critic(torch.from_numpy(batch.obs[j]).float()).squeeze(1)
+    v_loss = 0.5 * ((v - torch.from_numpy(batch.ret[j])) ** 2).mean()
+    r = ratio.detach().numpy().astype(np.float64)
+    return pg, ent, v_loss, float(np.mean(np.abs(r - 1) > eps)), float(np.mean((r - 1) - np.log(r)))
+
+
+def group_losses(agent, g: Groups, sums: tuple, k: int, eps: float):
+    """:func:`row_losses` of minibatch ``k``, summed per group: the clipped objective of a group
+    is its positive advantages times min(r, 1+eps) plus its negative ones times max(r, 1-eps)
+    (for a fixed sign, min(rA, clip(r)A) is linear in A), and the value loss of a window needs
+    only the count, sum and sum of squares of its returns. Exact, and the networks run on the
+    rollout's distinct windows only."""
+    import torch
+
+    pos, neg, cnt, nv, sv, rr, n, nj = sums
+    pos, neg, cnt, nv, sv = pos[k], neg[k], cnt[k], nv[k], sv[k]
+    # illegal logits at -1e9, not -inf: exp gives exactly 0 there and p * log p stays 0, not nan
+    logp_all = torch.log_softmax(agent.actor(g.table)[g.obs_of] + g.bias, 1)
+    ratio = torch.exp(logp_all.gather(1, g.act[:, None]).squeeze(1) - g.logp_old)
+    pg = -(pos * torch.clamp(ratio, max=1 + eps) + neg * torch.clamp(ratio, min=1 - eps)).sum() / n
+    ent = -(cnt[:, None] * logp_all.exp() * logp_all).sum() / n
+    v = agent.critic(g.table).squeeze(1)
+    v_loss = 0.5 * ((nv * v * v - 2 * v * sv).sum() + float(rr[k])) / nj
+    r, c = ratio.detach().numpy().astype(np.float64), cnt.numpy()
+    clip = float(c @ (np.abs(r - 1) > eps)) / n
+    kl = float(c @ ((r - 1) - np.log(r))) / n
+    return pg, ent, v_loss, clip, kl
 
 
 class Trainer:
-    """The rollout buffer, the env and the agent; :meth:`cycle` is one rollout + one update."""
+    """The rollout buffer, the env and the agent; :meth:`cycle` is one rollout + one update.
+
+    The rollout runs no torch per step: with r=1 windows (a dense code space) the actor's logits
+    and the critic's values are tabulated per window code, once per rollout for the windows the
+    last one used and on first sight for new ones, and each step is a code computation and one
+    sampling kernel over the env's arrays. Otherwise the networks run once per step on the
+    step's distinct windows (``--dedup``) or on every row.
+    """
 
     def __init__(self, cfg: Config, writer: Any = None) -> None:
         import torch
 
         self.cfg, self.writer = cfg, writer
         torch.manual_seed(cfg.seed)
-        self.rng = torch.Generator().manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
         self.lat, self.max_cycles = make_lattice(cfg)
         self.lat.reset(cfg.seed)
         b, n = self.lat.batch, self.lat.shape.modules
@@ -174,77 +367,106 @@ class Trainer:
         self.obs_size = int(np.prod(obs.shape[2:]))
         self.n_actions = mask.shape[2]
         self.agent = build_agent(self.obs_size, self.n_actions, common.net_arch(cfg), cfg.stay_bias)
-        self.optim = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True)
+        self.optim = torch.optim.Adam(self.agent.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
+        coded = code_weights(obs.shape[2:]) if cfg.dedup else None
+        self.weights = None if coded is None else coded[0]
+        if coded is not None:  # per window code: its observation row, logits and value
+            size = coded[1]
+            self.code_rows = np.zeros((size, self.obs_size), dtype=np.int8)
+            self.logit_table = np.zeros((size, self.n_actions), dtype=np.float32)
+            self.value_table = np.zeros(size, dtype=np.float32)
+            self.known = np.zeros(size, dtype=bool)
+            self.working = np.zeros(0, dtype=np.int64)  # the codes the last rollout used
         T, M = cfg.n_steps, self.M
-        self.buf_obs = torch.zeros((T, M, self.obs_size), dtype=torch.int8)
-        self.buf_mask = torch.zeros((T, M, self.n_actions), dtype=torch.bool)
-        self.buf_act = torch.zeros((T, M), dtype=torch.int64)
-        self.buf_logp = torch.zeros((T, M))
-        self.buf_val = torch.zeros((T, M))
-        self.buf_rew = torch.zeros((T, M))
-        self.buf_done = torch.zeros((T, M))  # 1: the episode ended after this step (no bootstrap)
-        self._set_obs(obs, mask)
+        self.buf_obs = np.zeros((T, M, self.obs_size), dtype=np.int8)
+        self.buf_code = np.zeros((T, M), dtype=np.int64)
+        self.buf_mask = np.zeros((T, M, self.n_actions), dtype=bool)
+        self.buf_bits = np.zeros((T, M), dtype=np.int64)
+        self.buf_act = np.zeros((T, M), dtype=np.int64)
+        self.buf_logp = np.zeros((T, M), dtype=np.float32)
+        self.buf_val = np.zeros((T, M), dtype=np.float32)
+        self.buf_rew = np.zeros((T, M), dtype=np.float32)
+        self.buf_done = np.zeros((T, M), dtype=np.float32)  # 1: the episode ended after this step
+        self.next_value = np.zeros(M, dtype=np.float32)
+        self.obs, self.mask = obs.reshape(M, -1), mask.reshape(M, -1)
         self.agent_steps = 0
         self.updates = 0
         self.episodes: list[tuple[float, float, float]] = []  # (velocity, split, rounds) of ended worlds
         self.history: list[dict[str, float]] = []
 
-    def _set_obs(self, obs: np.ndarray, mask: np.ndarray) -> None:
+    def _evaluate(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import torch
 
-        self.obs = torch.from_numpy(obs.reshape(self.M, -1))  # int8 view, no copy
-        self.mask = torch.from_numpy(mask.reshape(self.M, -1).view(np.bool_))
+        with torch.no_grad():
+            x = torch.from_numpy(rows).float()
+            return self.agent.actor(x).numpy(), self.agent.critic(x).squeeze(1).numpy()
+
+    def _tabulate(self, codes: np.ndarray, obs: np.ndarray) -> None:
+        """Fill the tables for the codes not tabulated under the current networks."""
+        fresh = ~self.known[codes]
+        if fresh.any():
+            idx = np.flatnonzero(fresh)
+            new, first = np.unique(codes[idx], return_index=True)
+            self.code_rows[new] = obs[idx[first]]
+            self.logit_table[new], self.value_table[new] = self._evaluate(self.code_rows[new])
+            self.known[new] = True
+
+    def policy_rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(index (M,), logits (K, A), values (K,)): row i's logits are ``logits[index[i]]``."""
+        if self.weights is not None:
+            codes = np.empty(len(obs), dtype=np.int64)
+            window_codes(obs, self.weights, codes)
+            self._tabulate(codes, obs)
+            return codes, self.logit_table, self.value_table
+        if self.cfg.dedup:
+            first, inverse = distinct(obs)
+            return (inverse, *self._evaluate(obs[first]))
+        return (np.arange(len(obs)), *self._evaluate(obs))
 
     def collect(self) -> None:
-        import torch
-
         cfg, lat = self.cfg, self.lat
-        agent = self.agent
-        with torch.no_grad():
-            for t in range(cfg.n_steps):
-                if cfg.dedup:
-                    first, inverse = distinct(self.obs.numpy())
-                    inv = torch.from_numpy(inverse)
-                    x = self.obs[torch.from_numpy(first)].float()
-                    logits = masked_logits(agent.actor(x)[inv], self.mask)
-                    value = agent.critic(x).squeeze(1)[inv]
-                else:
-                    x = self.obs.float()
-                    logits = masked_logits(agent.actor(x), self.mask)
-                    value = agent.critic(x).squeeze(1)
-                u = torch.rand(logits.shape, generator=self.rng).clamp_(1e-10, 1.0)
-                action = (logits - torch.log(-torch.log(u))).argmax(1)  # Gumbel-max sample
-                logp = torch.log_softmax(logits, 1).gather(1, action[:, None]).squeeze(1)
-                self.buf_obs[t] = self.obs
-                self.buf_mask[t] = self.mask
-                self.buf_act[t], self.buf_logp[t], self.buf_val[t] = action, logp, value
-                actions = action.numpy().reshape(self.B, self.N)
-                obs, mask, self.legal, rewards, terminated, _ = lat.step(actions, self.legal)
-                truncated = (lat.steps >= self.max_cycles) & ~terminated
-                rew = torch.from_numpy(rewards.reshape(-1).astype(np.float32))
-                done = terminated | truncated
-                if done.any():
-                    if truncated.any():  # bootstrap the cut-off tail from the last observation
-                        rows = np.repeat(truncated, self.N)
-                        last = torch.from_numpy(obs.reshape(self.M, -1)[rows]).float()
-                        rew[torch.from_numpy(rows)] += cfg.gamma * agent.critic(last).squeeze(1)
-                    for b in np.flatnonzero(done):  # finished worlds only
-                        m = lat.metrics(int(b))
-                        self.episodes.append((m["velocity"], float(m["components"] > 1), m["round"]))
-                    lat.reset_worlds(done)
-                    obs, mask, self.legal = lat.observe()
-                self.buf_rew[t] = rew
-                self.buf_done[t] = torch.from_numpy(np.repeat(done, self.N).astype(np.float32))
-                self._set_obs(obs, mask)
-            self.next_value = agent.critic(self.obs.float()).squeeze(1)
+        if self.weights is not None:  # the networks changed: tabulate the working set at once
+            self.known[:] = False
+            if len(self.working):
+                rows = self.code_rows[self.working]
+                self.logit_table[self.working], self.value_table[self.working] = self._evaluate(rows)
+                self.known[self.working] = True
+        for t in range(cfg.n_steps):
+            index, logits, values = self.policy_rows(self.obs)
+            self.buf_code[t] = index
+            self.buf_obs[t] = self.obs
+            self.buf_mask[t] = self.mask.view(np.bool_)
+            u = self.rng.random(self.M)
+            sample_actions(index, self.mask, logits, values, u, self.buf_act[t], self.buf_logp[t],
+                           self.buf_val[t], self.buf_bits[t])  # fmt: skip
+            actions = self.buf_act[t].reshape(self.B, self.N)
+            obs, mask, self.legal, rewards, terminated, _ = lat.step(actions, self.legal)
+            truncated = (lat.steps >= self.max_cycles) & ~terminated
+            rew = rewards.reshape(-1).astype(np.float32)
+            done = terminated | truncated
+            if done.any():
+                if truncated.any():  # bootstrap the cut-off tail from the last observation
+                    rows = np.repeat(truncated, self.N)
+                    index, _, values = self.policy_rows(obs.reshape(self.M, -1)[rows])
+                    rew[rows] += np.float32(cfg.gamma) * values[index]
+                for b in np.flatnonzero(done):  # finished worlds only
+                    m = lat.metrics(int(b))
+                    self.episodes.append((m["velocity"], float(m["components"] > 1), m["round"]))
+                lat.reset_worlds(done)
+                obs, mask, self.legal = lat.observe()
+            self.buf_rew[t] = rew
+            self.buf_done[t] = np.repeat(done, self.N)
+            self.obs, self.mask = obs.reshape(self.M, -1), mask.reshape(self.M, -1)
+        index, _, values = self.policy_rows(self.obs)
+        self.next_value = values[index]
+        if self.weights is not None:
+            self.working = np.flatnonzero(self.known)
         self.agent_steps += cfg.n_steps * self.M
 
-    def advantages(self):
-        import torch
-
+    def advantages(self) -> tuple[np.ndarray, np.ndarray]:
         cfg = self.cfg
-        adv = torch.zeros_like(self.buf_rew)
-        last = torch.zeros(self.M)
+        adv = np.zeros_like(self.buf_rew)
+        last = np.zeros(self.M, dtype=np.float32)
         for t in reversed(range(cfg.n_steps)):
             nxt = self.next_value if t == cfg.n_steps - 1 else self.buf_val[t + 1]
             live = 1.0 - self.buf_done[t]
@@ -253,104 +475,59 @@ class Trainer:
             adv[t] = last
         return adv, adv + self.buf_val
 
+    def batch(self) -> Batch:
+        """The last rollout as rows, with its advantages and returns."""
+        adv, ret = self.advantages()
+        rows = self.cfg.n_steps * self.M
+        return Batch(
+            obs=self.buf_obs.reshape(rows, -1),
+            codes=self.buf_code.reshape(rows) if self.weights is not None else None,
+            mask=self.buf_mask.reshape(rows, -1),
+            bits=self.buf_bits.reshape(rows),
+            act=self.buf_act.reshape(rows),
+            logp_old=self.buf_logp.reshape(rows),
+            adv=adv.reshape(rows),
+            ret=ret.reshape(rows),
+        )
+
     def update(self) -> dict[str, float]:
         import torch
 
         cfg, agent = self.cfg, self.agent
-        adv, ret = self.advantages()
-        obs = self.buf_obs.reshape(-1, self.obs_size)
-        mask = self.buf_mask.reshape(-1, self.n_actions)
-        act, logp_old = self.buf_act.reshape(-1), self.buf_logp.reshape(-1)
-        adv, ret = adv.reshape(-1), ret.reshape(-1)
-        total = obs.shape[0]
+        batch = self.batch()
+        total = len(batch.act)
         eps = cfg.clip_range
-        if cfg.dedup:
-            groups = Groups(obs, mask, act, logp_old)
-
-        def row_losses(i, j):
-            """The textbook per-row losses (``--no-dedup``)."""
-            logp_all = torch.log_softmax(masked_logits(agent.actor(obs[i].float()), mask[i]), 1)
-            ratio = torch.exp(logp_all.gather(1, act[i, None]).squeeze(1) - logp_old[i])
-            a = adv[i]
-            a = (a - a.mean()) / (a.std() + 1e-8)
-            pg = torch.max(-a * ratio, -a * ratio.clamp(1 - eps, 1 + eps)).mean()
-            ent = -(logp_all.exp() * logp_all.masked_fill(~mask[i], 0.0)).sum(1).mean()
-            v = agent.critic(obs[j].float()).squeeze(1)
-            v_loss = 0.5 * ((v - ret[j]) ** 2).mean()
-            with torch.no_grad():
-                clip = ((ratio - 1).abs() > eps).float().mean()
-                kl = ((ratio - 1) - torch.log(ratio)).mean()
-            return pg, ent, v_loss, clip, kl
-
-        def group_sums(rows_pi, rows_v):
-            """For every minibatch of an epoch at once ((n_mb, rows) index tensors): the sums per
-            group the grouped losses need, in a few ops over all rows."""
-            g, n_mb = groups, rows_pi.shape[0]
-            a = adv[rows_pi]
-            a = (a - a.mean(1, keepdim=True)) / (a.std(1, keepdim=True) + 1e-8)
-            key = (torch.arange(n_mb)[:, None] * g.size + g.row_group[rows_pi]).reshape(-1)
-            pos = torch.zeros(n_mb * g.size).index_add_(0, key, a.clamp(min=0).reshape(-1))
-            neg = torch.zeros(n_mb * g.size).index_add_(0, key, a.clamp(max=0).reshape(-1))
-            cnt = torch.bincount(key, minlength=n_mb * g.size).float()
-            u = len(g.table)
-            vkey = (torch.arange(n_mb)[:, None] * u + g.row_obs[rows_v]).reshape(-1)
-            r = ret[rows_v]
-            nv = torch.bincount(vkey, minlength=n_mb * u).float()
-            sv = torch.zeros(n_mb * u).index_add_(0, vkey, r.reshape(-1))
-            rr = (r * r).sum(1)
-            shape = (n_mb, -1)
-            return (pos.view(shape), neg.view(shape), cnt.view(shape), nv.view(shape), sv.view(shape), rr,
-                    rows_pi.shape[1], rows_v.shape[1])  # fmt: skip
-
-        def group_losses(sums, k):
-            """The same losses summed per group of identical (observation, mask, action) rows:
-            they share logits, the old log-probability and so the ratio, and the clipped
-            objective of a group is its positive advantages times min(r, 1+eps) plus its negative
-            ones times max(r, 1-eps); the value loss per distinct observation needs only the
-            count, sum and sum of squares of its returns. Exact, and the networks run on the
-            rollout's distinct observations only."""
-            g = groups
-            pos, neg, cnt, nv, sv, rr, n, nj = sums
-            pos, neg, cnt, nv, sv = pos[k], neg[k], cnt[k], nv[k], sv[k]
-            logp_all = torch.log_softmax(masked_logits(agent.actor(g.table)[g.obs_of], g.mask), 1)
-            ratio = torch.exp(logp_all.gather(1, g.act[:, None]).squeeze(1) - g.logp_old)
-            pg = -(pos * torch.clamp(ratio, max=1 + eps) + neg * torch.clamp(ratio, min=1 - eps)).sum() / n
-            ent_g = -(logp_all.exp() * logp_all.masked_fill(~g.mask, 0.0)).sum(1)
-            ent = (cnt * ent_g).sum() / n
-            v = agent.critic(g.table).squeeze(1)
-            v_loss = 0.5 * ((nv * v * v - 2 * v * sv).sum() + rr[k]) / nj
-            with torch.no_grad():
-                clip = (cnt * ((ratio - 1).abs() > eps).float()).sum() / n
-                kl = (cnt * ((ratio - 1) - torch.log(ratio))).sum() / n
-            return pg, ent, v_loss, clip, kl
-
-        choice = mask.sum(1) > 1 if cfg.drop_forced else torch.ones(total, dtype=torch.bool)
-        pi_idx = torch.nonzero(choice).squeeze(1)
+        groups = Groups(batch, self.code_rows if self.weights is not None else None) if cfg.dedup else None
+        bits = batch.bits
+        choice = (bits & (bits - 1)) != 0 if cfg.drop_forced else np.ones(total, dtype=bool)
+        pi_idx = np.flatnonzero(choice)
         mb = common.minibatch_size(cfg, self.M)
         n_mb = max(1, total // mb)
         if len(pi_idx) < 2 * n_mb:  # (almost) no choice was made in this rollout: use every row
-            pi_idx = torch.arange(total)
+            pi_idx = np.arange(total)
         pi_mb = len(pi_idx) // n_mb
         stats = {"pg_loss": 0.0, "v_loss": 0.0, "entropy": 0.0, "clipfrac": 0.0, "approx_kl": 0.0}
         count = 0
         for _ in range(cfg.n_epochs):
-            perm = torch.randperm(total, generator=self.rng)
-            pperm = pi_idx[torch.randperm(len(pi_idx), generator=self.rng)]
-            rows_pi = pperm[: n_mb * pi_mb].view(n_mb, pi_mb)
-            rows_v = perm[: n_mb * mb].view(n_mb, mb)
-            sums = group_sums(rows_pi, rows_v) if cfg.dedup else None
+            rows_pi = pi_idx[self.rng.permutation(len(pi_idx))[: n_mb * pi_mb]].reshape(n_mb, pi_mb)
+            rows_v = self.rng.permutation(total)[: n_mb * mb].reshape(n_mb, mb)
+            sums = groups.sums(batch, rows_pi, rows_v) if groups is not None else None
             for k in range(n_mb):
-                if sums is not None:
-                    pg, ent, v_loss, clip, kl = group_losses(sums, k)
+                if groups is not None and sums is not None:
+                    pg, ent, v_loss, clip, kl = group_losses(agent, groups, sums, k, eps)
                 else:
-                    pg, ent, v_loss, clip, kl = row_losses(rows_pi[k], rows_v[k])
+                    pg, ent, v_loss, clip, kl = row_losses(agent, batch, rows_pi[k], rows_v[k], eps)
                 loss = pg - cfg.ent_coef * ent + cfg.vf_coef * v_loss
                 self.optim.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm, foreach=True)
                 self.optim.step()
-                for key, val in zip(stats, (pg, v_loss, ent, clip, kl), strict=True):
-                    stats[key] += float(val.detach())
+                for key, val in zip(
+                    stats,
+                    (float(pg.detach()), float(v_loss.detach()), float(ent.detach()), clip, kl),
+                    strict=True,
+                ):
+                    stats[key] += val
                 count += 1
         self.updates += 1
         out = {k: v / max(count, 1) for k, v in stats.items()}
