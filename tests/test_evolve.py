@@ -53,3 +53,33 @@ def test_short_search_writes_a_checked_rule_file(tmp_path):
     assert json.loads(out.with_suffix(".json").read_text())["best_min_ratio"] == report["best_min_ratio"]
     back = LookupTablePolicy.from_policy(RulePolicy(rules))  # the file holds a moving controller
     assert (back.moves != 0).sum() > 0
+
+
+def test_board_fitness_is_the_board_cell_score(tmp_path):
+    """--tasks scores a candidate with the board's own evaluate + cell score, on seeds it names."""
+    from ca_env.bench.protocol import evaluate
+    from ca_env.bench.scoring import score_metrics
+    from ca_env.bench.suite import get_suite
+
+    cfg = evolve.Config(tasks="flat-3x2,bumps-h1", task_seeds="100", looks=2, out=str(tmp_path / "b.rules"))
+    fitness = evolve.BoardFitness(cfg)
+    allowed = evolve.allowed_moves(True)
+    moves = evolve.crop_table(evolve.EIGHT_3X3, allowed)
+    worst, mean, per_task, visited = fitness(moves)
+    policy = RulePolicy(evolve.rules_of(moves, "candidate")[1])
+    tasks = {t.name: t for t in get_suite("v1").tasks}
+    want = {n: score_metrics(evaluate(policy, tasks[n], 100).metrics, tasks[n].v_ref, tasks[n].pass_x is not None)
+            for n in ("flat-3x2", "bumps-h1")}  # fmt: skip
+    assert per_task == want
+    assert worst == min(want.values()) and mean == np.mean(list(want.values()))
+    assert len(visited) > 0 and all(0 <= c < 3**8 for c in visited)
+
+
+def test_search_on_board_tasks_with_the_eight_crop(tmp_path):
+    out = tmp_path / "board.rules"
+    cfg = evolve.Config(tasks="flat-3x2", task_seeds="100", mu=2, lam=2, generations=1, init="", init_random=1,
+                        init_eight=True, looks=2, out=str(out))  # fmt: skip
+    report = evolve.main(cfg)
+    assert report["evaluations"] == 3 + 2  # five crop, eight crop, one random; two offspring
+    assert report["best_ratios"]["flat-3x2"] == report["best_mean_ratio"]
+    load_rules(str(out))

@@ -68,6 +68,55 @@ rule R5: move S
 """
 
 
+#: the 8-rule set cut to its 3x3 window (its cells beyond dx=+-1 dropped, so the first match
+#: wins): a seed that knows the climb over bumps (R6-R8); cropped it can split, the shield then
+#: keeps only its safe moves
+EIGHT_3X3 = """\
+name: eight-3x3
+exclusive: no
+
+rule R1: move N
+    . . #
+    ? @ #
+    ? ? ?
+
+rule R2: move NE
+    ? . .
+    . @ #
+    ? ? ?
+
+rule R3: move E
+    n . ?
+    n @ .
+    ? # #
+
+rule R4: move SE
+    ? . n
+    n @ .
+    ? # .
+
+rule R5: move S
+    ? ? n
+    # @ n
+    # . ?
+
+rule R6: move NW
+    . # ?
+    . @ n
+    ? n X
+
+rule R7: move SW
+    # O #
+    # @ ?
+    . . ?
+
+rule R8: move SW
+    n O O
+    # @ ?
+    . . n
+"""
+
+
 @dataclass
 class Config:
     """(mu + lambda) search over 3x3 lookup tables, fitness from the compiled kernel."""
@@ -104,6 +153,15 @@ class Config:
     """rule files (3x3, stateless) tabulated into the initial population, comma separated"""
     init_random: int = 4
     """random tables in the initial population (beside the 5-rule set's 3x3 crop)"""
+    init_eight: bool = False
+    """also seed the population with the 8-rule set's 3x3 crop (EIGHT_3X3), shielded"""
+    tasks: str = ""
+    """benchmark (suite v1) task names, comma separated: when given, the fitness is the board's
+    own cell score (``ca_env.bench``: progress, passing, splits) on these tasks over
+    --task-seeds, ranked by its mean, then its minimum (--shapes, --rounds, --steady and --select
+    then do not apply)"""
+    task_seeds: str = "100,101"
+    """seeds of the --tasks evaluations (the board plays seeds 0-9: these are others)"""
     seed: int = 0
     """seed of the search and of the evaluation worlds"""
     out: str = "runs/evolve/evolved.rules"
@@ -124,11 +182,16 @@ def allowed_moves(shield: bool) -> list[np.ndarray]:
 
 def five_crop_table(allowed: list[np.ndarray]) -> np.ndarray:
     """The 5-rule set's 3x3 crop tabulated, every move outside ``allowed`` replaced by stay."""
+    return crop_table(FIVE_3X3, allowed)
+
+
+def crop_table(text: str, allowed: list[np.ndarray]) -> np.ndarray:
+    """A 3x3 rule set's table, every move outside ``allowed`` replaced by stay."""
     from ca_env.policies.rulesets import RulePolicy
     from ca_env.policies.table import LookupTablePolicy
     from ca_env.rulelang import parse_rules
 
-    policy = RulePolicy(parse_rules(FIVE_3X3, "<five-3x3>"))
+    policy = RulePolicy(parse_rules(text, "<crop>"))
     moves = LookupTablePolicy.from_policy(policy).moves.copy()
     ok = np.array([m in a for m, a in zip(moves, allowed, strict=True)])
     moves[~ok] = 0
@@ -162,13 +225,14 @@ def window_codes(world) -> np.ndarray:
 
 
 def velocities(
-    rules, shape: str, rounds: int, worlds: int, seed: int, looks: int = 0, steady: bool = False
-) -> tuple[np.ndarray, int, np.ndarray]:
-    """Per-world velocity of a rule set on flat ground, the number of worlds that split, and the
-    table entries seen at ``looks`` evenly spaced rounds."""
+    rules, shape: str, rounds: int, worlds: int, seed: int, looks: int = 0, steady: bool = False,
+    terrain: str = "flat",
+) -> tuple[np.ndarray, int, np.ndarray]:  # fmt: skip
+    """Per-world velocity of a rule set (on flat ground unless ``terrain``), the number of worlds
+    that split, and the table entries seen at ``looks`` evenly spaced rounds."""
     from ca_env.core.simulator import Simulator
 
-    sim = Simulator(rules, shape=shape, batch=worlds, seed=seed)
+    sim = Simulator(rules, shape=shape, terrain=terrain, batch=worlds, seed=seed)
     seen = []
     half = None
     chunks = max(looks, 2 if steady else 1)
@@ -184,6 +248,54 @@ def velocities(
     if steady and half is not None and sim.rounds > half[0]:
         velocity = (sim.world.centroid_x() - half[1]) / (sim.rounds - half[0])
     return velocity, sum(s.splits > 0 or s.components > 1 for s in summ), codes
+
+
+class BoardFitness:
+    """The board's cell score of a candidate on suite-v1 tasks (``--tasks``), over seeds the
+    board does not play; the windows visited come from a quarter-length run of each task."""
+
+    def __init__(self, cfg: Config) -> None:
+        from ca_env.bench.suite import get_suite
+
+        self.cfg = cfg
+        names = [t.strip() for t in cfg.tasks.split(",") if t.strip()]
+        by_name = {t.name: t for t in get_suite("v1").tasks}
+        unknown = [n for n in names if n not in by_name]
+        if unknown:
+            raise ValueError(f"--tasks: not suite-v1 tasks: {', '.join(unknown)}")
+        self.tasks = [by_name[n] for n in names]
+        self.seeds = [int(x) for x in cfg.task_seeds.split(",") if x.strip()]
+        self.shapes = names
+        self.ref = {t.name: t.v_ref for t in self.tasks}
+        self.evaluations = 0
+        self.module_updates = 0
+        self.sim_seconds = 0.0
+
+    def __call__(self, moves: np.ndarray) -> tuple[float, float, dict[str, float], np.ndarray]:
+        """(min cell score, mean cell score, mean score per task, table entries visited)."""
+        from ca_env.bench.protocol import evaluate_seeds
+        from ca_env.bench.scoring import score_metrics
+        from ca_env.policies.rulesets import RulePolicy
+
+        self.evaluations += 1
+        built = rules_of(moves, "candidate")
+        if built is None:
+            return -1000.0, -1000.0, {}, np.zeros(0, dtype=np.int64)
+        rules = built[1]
+        policy = RulePolicy(rules)
+        start = time.perf_counter()
+        cells, per_task, visited = [], {}, []
+        for task in self.tasks:
+            evs = evaluate_seeds(policy, task, self.seeds)
+            scores = [score_metrics(e.metrics, task.v_ref, task.pass_x is not None) for e in evs]
+            cells += scores
+            per_task[task.name] = float(np.mean(scores))
+            self.module_updates += evs[0].metrics.modules * task.rounds * len(self.seeds)
+            looked = velocities(rules, task.shape, max(1, task.rounds // 4), 1, self.seeds[0],
+                                self.cfg.looks, terrain=task.resolved_terrain())  # fmt: skip
+            visited.append(looked[2])
+        self.sim_seconds += time.perf_counter() - start
+        return float(min(cells)), float(np.mean(cells)), per_task, np.unique(np.concatenate(visited))
 
 
 class Fitness:
@@ -231,10 +343,9 @@ def main(cfg: Config) -> dict:
     allowed = allowed_moves(cfg.shield)
     choice = np.array([len(a) > 1 for a in allowed])
     choice_idx = np.flatnonzero(choice)
-    fitness = Fitness(cfg)
-    print(
-        f"5-rule velocity per shape: {fitness.ref}; {len(choice_idx)} table entries with a choice", flush=True
-    )
+    fitness: Fitness | BoardFitness = BoardFitness(cfg) if cfg.tasks else Fitness(cfg)
+    what = "reference velocity per task" if cfg.tasks else "5-rule velocity per shape"
+    print(f"{what}: {fitness.ref}; {len(choice_idx)} table entries with a choice", flush=True)
 
     def random_table() -> np.ndarray:
         moves = np.zeros(3**8, dtype=np.int64)
@@ -262,6 +373,8 @@ def main(cfg: Config) -> dict:
 
     def key(item) -> tuple[float, ...]:
         worst, mean, ratios = item[0][0], item[0][1], item[0][2]
+        if cfg.tasks:
+            return mean, worst
         if cfg.select == "min":
             return worst, mean
         capped = float(np.mean([min(r, 1.0) for r in ratios.values()])) if ratios else 0.0
@@ -269,6 +382,8 @@ def main(cfg: Config) -> dict:
 
     start = time.perf_counter()
     pop = [five_crop_table(allowed)] + [tabulated(p) for p in cfg.init.split(",") if p.strip()]
+    if cfg.init_eight:
+        pop.append(crop_table(EIGHT_3X3, allowed))
     pop += [random_table() for _ in range(cfg.init_random)]
     scored = [(fitness(m), m) for m in pop]
     curve = []
@@ -302,10 +417,13 @@ def main(cfg: Config) -> dict:
     (best_min, best_mean, ratios, _), moves = max(scored, key=key)
     out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    if cfg.tasks:
+        what = f"fitness: mean board cell score on {cfg.tasks} (seeds {cfg.task_seeds}) = {best_mean:.1f}"
+    else:
+        what = f"fitness: min over {cfg.shapes} of velocity / 5-rule velocity = {best_min:.3f}"
     comment = (
         f"{out.name}: a 3x3 lookup table found by train/evolve.py ((mu+lambda) search, compiled kernel)\n"
-        f"fitness: min over {cfg.shapes} of velocity / 5-rule velocity = {best_min:.3f}\n"
-        f"command: {' '.join(sys.argv)}"
+        f"{what}\ncommand: {' '.join(sys.argv)}"
     )
     built = rules_of(moves, out.stem, comment)
     report = {
