@@ -423,28 +423,36 @@ def check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack):
 
 @nb.njit(cache=True)
 def fill_window(cells, pos, state, x0, y0, b, tmap, tx0, ty0):
-    """Redraw world b's window from the terrain map and the module positions."""
+    """Redraw world b's window from the terrain map and the module positions.
+
+    Below the map is solid, above it empty; columns beyond its west and east edges repeat the
+    edge column. Each window row is written as three runs (west of the map, over it, east of
+    it) into layer 0 and copied to the other layers: the window is redrawn whenever it moves."""
     depth = cells.shape[1]
     height = cells.shape[2]
     width = cells.shape[3]
     t_h = tmap.shape[0]
     t_w = tmap.shape[1]
+    left = tx0 - x0[b]  # window columns gx < left lie west of the map
+    west_end = min(max(left, 0), width)
+    east_start = min(max(left + t_w, west_end), width)
     for gy in range(height):
         ty = y0 + gy - ty0
-        for gx in range(width):
-            if ty < 0:
-                v = 1
-            elif ty >= t_h:
-                v = 0
-            else:
-                tx = x0[b] + gx - tx0
-                if tx < 0:
-                    tx = 0
-                elif tx >= t_w:
-                    tx = t_w - 1
-                v = tmap[ty, tx]
-            for z in range(depth):
-                cells[b, z, gy, gx] = v
+        row = cells[b, 0, gy]
+        if ty < 0 or ty >= t_h:
+            v = 1 if ty < 0 else 0
+            for gx in range(width):
+                row[gx] = v
+        else:
+            src = tmap[ty]
+            for gx in range(west_end):
+                row[gx] = src[0]
+            for gx in range(west_end, east_start):
+                row[gx] = src[gx - left]
+            for gx in range(east_start, width):
+                row[gx] = src[t_w - 1]
+        for z in range(1, depth):
+            cells[b, z, gy, :] = row
     for i in range(pos.shape[1]):
         cells[b, pos[b, i, 2], pos[b, i, 1] - y0, pos[b, i, 0] - x0[b]] = MODULE + state[b, i]
 
