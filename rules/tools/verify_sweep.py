@@ -1,11 +1,11 @@
 """Print a markdown table of exhaustive verifications of rule sets over a family of obstacles.
 
     .venv/bin/python rules/tools/verify_sweep.py --rules eight,eight_rulesmd --family low
-    .venv/bin/python rules/tools/verify_sweep.py --rules twentytwo,twentytwo_without_a5 --family high
+    .venv/bin/python rules/tools/verify_sweep.py --rules twentytwo,twentytwo_without_a5 --family high --shapes 3x2,4x2,3x3
 
 ``low``: 3x2, 4x2, 3x3, 4x3 over pits 1-3 wide, bumps 1-2 wide and steps, of every height or
-depth 1..H-1 (the 8-rule set's claim). ``high``: 3x2, 4x2, 3x3 over walls 1 wide and steps of
-height H..2H (the 22-rule set's). Round-robin; every row is one ``ca-env verify`` command.
+depth 1..H-1 (the 8-rule set's claim). ``high``: 3x2, 4x2, 3x3 and 4x3 over walls 1 wide and
+steps of height H..2H (the 22-rule set's). ``--shapes`` keeps only the robots named. Round-robin; every row is one ``ca-env verify`` command.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def cases(family: str):
                     yield shape, f"bumps:x={w + 1},h={d},w={bw},gap=6,n=1"
                 yield shape, f"step:x={w + 1},h={d}"
     else:
-        for shape, w, h in (("3x2", 3, 2), ("4x2", 4, 2), ("3x3", 3, 3)):
+        for shape, w, h in (("3x2", 3, 2), ("4x2", 4, 2), ("3x3", 3, 3), ("4x3", 4, 3)):
             for kind in ("wall", "step"):
                 for height in range(h, 2 * h + 1):
                     yield (
@@ -46,11 +46,14 @@ def main() -> None:
     p.add_argument("--rules", required=True, help="comma-separated names or paths")
     p.add_argument("--family", choices=("low", "high"), required=True)
     p.add_argument("--max-states", type=int, default=DEFAULT_MAX_STATES)
+    p.add_argument("--shapes", default=None, help="comma-separated robots to keep, e.g. 3x2,4x2,3x3")
     args = p.parse_args()
     print("| rules | shape | terrain | states | complete | safety | deadlock-free | progress | command |")
     print("|---|---|---|---:|---|---|---|---|---|")
     for name in args.rules.split(","):
         for shape, terrain in cases(args.family):
+            if args.shapes is not None and shape not in args.shapes.split(","):
+                continue
             r = verify(name, shape, terrain, "round-robin", max_states=args.max_states)
             v = r.verdicts
             command = f"ca-env verify --rules {name} --shape {shape} --terrain {terrain} --max-states {args.max_states}"
