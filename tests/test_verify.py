@@ -386,6 +386,26 @@ def test_compiled_search_equals_the_reference(rules, shape, terrain, scheduler):
 
 
 @pytest.mark.parametrize(("rules", "shape", "terrain", "scheduler"), _CROSS)
+def test_window_matching_equals_the_test_loop(rules, shape, terrain, scheduler):
+    """The one-word window match and the loop over tests (used when the window does not fit a
+    word) find the same rules: same states, tree and edges."""
+    from ca_env.verify.compiled import P_WINDOW, CompiledSpace
+
+    explorer = Explorer(load_rules(rules), parse_shape(shape), parse_terrain(terrain), scheduler)
+    space = CompiledSpace(explorer)
+    assert space.prm[P_WINDOW] & 255  # these rule sets fit the window
+    window = space.explore()
+    space.prm[P_WINDOW] &= ~255
+    loop = space.explore()
+    assert np.array_equal(window.keys.rows, loop.keys.rows)
+    for name in ("parent", "via_cell", "via_rule", "via_exact", "edge_dst", "edge_indptr"):
+        assert np.array_equal(np.asarray(getattr(window, name)), np.asarray(getattr(loop, name))), name
+    assert np.array_equal(window.edge_weight[0], loop.edge_weight[0])
+    assert list(window.split_states) == list(loop.split_states)
+    assert list(window.deadlock_states) == list(loop.deadlock_states)
+
+
+@pytest.mark.parametrize(("rules", "shape", "terrain", "scheduler"), _CROSS)
 def test_compiled_verdicts_and_traces_equal_the_reference(rules, shape, terrain, scheduler):
     fast = verify(rules, shape, terrain, scheduler)
     ref = verify(rules, shape, terrain, scheduler, reference=True)

@@ -11,6 +11,9 @@ code when the terrain is not flat. A 5x4 robot of the 5-rule set is 4 words (32 
 visited set is an open-addressing hash table of state indices (with hash fingerprints) over those rows; parents,
 actions and flags are per-state arrays and edges are ``int32``/``int8`` arrays in BFS order.
 The search runs in chunks so Python can grow the arrays and print progress between them.
+What depends on a state's configuration alone (its row less the processed bits: the category
+grid, the rule matches, each move's split test and shift) is kept from the state expanded just
+before and reused when the configuration is the same, as it is for most round-robin states.
 """
 
 from __future__ import annotations
@@ -55,7 +58,9 @@ _BATCH = 16
     P_LIMIT,
     P_SIZE,
     P_PREFETCH,
-) = range(19)
+    P_WINDOW,
+    P_MARGIN,
+) = range(21)
 
 _U1 = np.uint64(1)
 _HASH_C1 = np.uint64(0xFF51AFD7ED558CCD)
@@ -317,6 +322,8 @@ def _search(
     rule_moves,
     rule_set,
     bases,
+    win_off,
+    win_reject,
 ):
     """Expand states from ctr[2] in index order (split states are skipped) until done or paused.
 
@@ -324,6 +331,12 @@ def _search(
     deadlock. edge_start[u]: index of u's first edge (edges are grouped by source in BFS order);
     edge_info: ``dx << 1 | exact``. Returns _DONE, _GROW (arrays too small for one more batch),
     _BOUND or _PAUSE.
+
+    Rule matching, when the rules' tested cells fit (``prm[P_WINDOW]``): the cells a module's
+    rules test, ``win_off``, as one word of one-hot categories (a field of ``num_categories + 1``
+    bits per cell, the last bit "outside the frame"); rule k matches when that word has no bit
+    of ``win_reject[k]`` (the categories its tests refuse), one AND per rule instead of a loop of
+    tests with a branch each. Otherwise the tests are looped over (``test_*``).
 
     States are expanded a batch at a time: the successors of up to _BATCH states are generated
     with their hashes, their table slots (and the rows the fingerprints point at) are prefetched,
@@ -350,8 +363,27 @@ def _search(
     nf = np.empty(n, np.int64)
     fire = np.empty(n, np.int64)
     cols = np.empty(n, np.int64)
-    grid = np.empty(fbits, np.uint8)
+    margin = prm[P_MARGIN]  # cells around the frame, category "outside", for the window word
+    grid_pad = np.full(fbits + 2 * margin, (prm[P_WINDOW] >> 8) & 255, np.uint8)
+    grid = grid_pad[margin : margin + fbits]
+    window = (prm[P_WINDOW] & 255) != 0
+    n_win = win_off.shape[0]
+    fbw_win = np.uint64(prm[P_WINDOW] >> 16)
     grid_base = -1
+    # the configuration last decoded (the row less processed bits) and what depends on it alone
+    have_cfg = False
+    cfg_row = np.zeros(w, np.uint64)
+    fire_all = np.full(n, -1, np.int64)
+    mv_known = np.zeros(n, np.int64)
+    mv_split = np.zeros(n, np.int64)
+    mv_shift = np.zeros(n, np.int64)
+    fx0 = 0
+    b = 0
+    code = 0
+    prc = np.zeros(n, np.int64)  # 1: module i is processed (round-robin)
+    min1 = 0
+    cnt1 = 0
+    min2 = 0
     seen = np.zeros(fbits, np.int64)
     stack = np.empty(n + 1, np.int64)
     # the batch: successor rows, hashes, acting cell, rule (-1 idle), exact, split, dx
@@ -368,9 +400,16 @@ def _search(
     per = prm[P_PER_WORD]
     fbw = prm[P_FBW]
     proc_bits = np.zeros(w, np.uint64)  # the processed bits of every field, per word
-    if rr:
-        for i in range(n):
-            proc_bits[i // per] |= _U1 << np.uint64((i % per) * fbw)
+    proc_word = np.empty(n, np.int64)  # module i's processed bit: word and mask (no divisions
+    proc_mask = np.empty(n, np.uint64)  # per idle turn: per is not a compile-time constant)
+    for i in range(n):
+        proc_word[i] = i // per
+        proc_mask[i] = _U1 << np.uint64((i % per) * fbw)
+        if rr:
+            proc_bits[i // per] |= proc_mask[i]
+    col_of = np.empty(fbits, np.int64)  # column of a frame cell, without a division per module
+    for c in range(fbits):
+        col_of[c] = c % fw
     stamp = ctr[4]
     done_budget = 0
     ring = np.array([fw, fw + 1, 1, 1 - fw, -fw, -fw - 1, -1, fw - 1], np.int64)  # N NE E SE S SW W NW
@@ -396,57 +435,91 @@ def _search(
             cur = u
             b_count[nb_] = ns_
             b_dead[nb_] = 0
-            code = _decode(states[cur], fld, prm)
-            fx0 = _fx0_of_code(code, prm)
-            b = 0
-            if not prm[P_INVARIANT]:
-                b = min(max(fx0 - prm[P_FX_LO], 0), prm[P_N_FX] - 1)
-            if b != grid_base:  # the grid holds bases[grid_base] outside the modules' cells
-                grid[:] = bases[b]
-                grid_base = b
-            min1 = fbits  # smallest module column, how many modules have it, next smallest column
-            cnt1 = 0
-            min2 = fbits
+            decoded = False  # fld holds this row's fields (decoded when needed)
+            # The configuration (the row less its processed bits) is most often the previous
+            # state's (round-robin siblings that idled): its grid, columns, matches and moves
+            # are then reused as they are.
+            hit = have_cfg
+            if hit:
+                for t in range(w):
+                    if (states[cur, t] & ~proc_bits[t]) != cfg_row[t]:
+                        hit = False
+                        break
+            if not hit:
+                code = _decode(states[cur], fld, prm)
+                decoded = True
+                fx0 = _fx0_of_code(code, prm)
+                b = 0
+                if not prm[P_INVARIANT]:
+                    b = min(max(fx0 - prm[P_FX_LO], 0), prm[P_N_FX] - 1)
+                if b != grid_base:  # the grid holds bases[grid_base] outside the modules' cells
+                    grid[:] = bases[b]
+                    grid_base = b
+                elif have_cfg:
+                    for i in range(n):
+                        grid[cells[i]] = bases[b, cells[i]]
+                min1 = fbits  # smallest module column, how many modules have it, next smallest
+                cnt1 = 0
+                min2 = fbits
+                for i in range(n):
+                    c = fld[i] >> cs
+                    cells[i] = c
+                    sts[i] = (fld[i] >> pb) & smask
+                    grid[c] = MODULE + sts[i]
+                    col = col_of[c]
+                    cols[i] = col
+                    if col < min1:
+                        min2 = min1
+                        min1 = col
+                        cnt1 = 1
+                    elif col == min1:
+                        cnt1 += 1
+                    elif col < min2:
+                        min2 = col
+                for i in range(n):  # every module, processed or not: the match is the config's
+                    fire_all[i] = -1
+                    mv_known[i] = 0
+                    c = cells[i]
+                    if window:
+                        x = np.uint64(0)
+                        q0 = c + margin
+                        sh_w = np.uint64(0)
+                        for j in range(n_win):
+                            x |= (_U1 << np.uint64(grid_pad[q0 + win_off[j]])) << sh_w
+                            sh_w += fbw_win
+                        for k in range(n_rules):
+                            if (x & win_reject[k]) == 0:
+                                fire_all[i] = k
+                                break
+                        continue
+                    for k in range(n_rules):
+                        ok = True
+                        for j in range(test_start[k], test_start[k + 1]):
+                            q = c + test_off[j]
+                            if q < 0 or q >= fbits or not ((test_mask[j] >> np.uint64(grid[q])) & _U1):
+                                ok = False
+                                break
+                        if ok:
+                            fire_all[i] = k
+                            break
+                for t in range(w):
+                    cfg_row[t] = states[cur, t] & ~proc_bits[t]
+                have_cfg = True
             n_proc = 0
-            for i in range(n):
-                c = fld[i] >> cs
-                cells[i] = c
-                sts[i] = (fld[i] >> pb) & smask
-                n_proc += fld[i] & pb
-                grid[c] = MODULE + sts[i]
-                col = c % fw
-                cols[i] = col
-                if col < min1:
-                    min2 = min1
-                    min1 = col
-                    cnt1 = 1
-                elif col == min1:
-                    cnt1 += 1
-                elif col < min2:
-                    min2 = col
             matched = False
             for i in range(n):
-                fire[i] = -1
-                if fld[i] & pb:
-                    continue  # processed: it cannot act before the round ends
-                c = cells[i]
-                for k in range(n_rules):
-                    ok = True
-                    for j in range(test_start[k], test_start[k + 1]):
-                        q = c + test_off[j]
-                        if q < 0 or q >= fbits or not ((test_mask[j] >> np.uint64(grid[q])) & _U1):
-                            ok = False
-                            break
-                    if ok:
-                        fire[i] = k
+                prc[i] = 1 if rr and (states[cur, proc_word[i]] & proc_mask[i]) else 0
+                if prc[i]:
+                    n_proc += 1
+                    fire[i] = -1  # processed: it cannot act before the round ends
+                else:
+                    fire[i] = fire_all[i]
+                    if fire[i] >= 0:
                         matched = True
-                        break
             nb_ += 1
             u += 1
             if rr and n_proc == 0 and not matched:
                 b_dead[nb_ - 1] = 1  # a whole round in which no rule fires
-                for i in range(n):
-                    grid[cells[i]] = bases[b, cells[i]]
                 continue
             for k in range(n_rules):
                 moves = rule_moves[k] != 0
@@ -454,6 +527,9 @@ def _search(
                     if fire[i] != k:
                         continue
                     dest = cells[i] + rule_off[k]
+                    if not decoded:
+                        _decode(states[cur], fld, prm)
+                        decoded = True
                     for m in range(n):
                         nf[m] = fld[m]
                     st_new = sts[i] if rule_set[k] < 0 else rule_set[k]
@@ -464,16 +540,22 @@ def _search(
                     split = False
                     shift = 0
                     if moves:
-                        grid[cells[i]] = bases[b, cells[i]]
-                        grid[dest] = MODULE
-                        if not _locally_connected(grid, cells[i], dest, ring, fbits):
-                            stamp += 1
-                            split = not _connected(grid, dest, n, fw, fbits, seen, stamp, stack)
-                        grid[dest] = bases[b, dest]
-                        grid[cells[i]] = MODULE + sts[i]
-                        mincol = min2 if (cols[i] == min1 and cnt1 == 1) else min1
-                        mincol = min(mincol, cols[i] + rule_dx[k])
-                        shift = mincol - pad
+                        if not mv_known[i]:  # the move's split and shift: the config's too
+                            grid[cells[i]] = bases[b, cells[i]]
+                            grid[dest] = MODULE
+                            sp_ = False
+                            if not _locally_connected(grid, cells[i], dest, ring, fbits):
+                                stamp += 1
+                                sp_ = not _connected(grid, dest, n, fw, fbits, seen, stamp, stack)
+                            grid[dest] = bases[b, dest]
+                            grid[cells[i]] = MODULE + sts[i]
+                            mincol = min2 if (cols[i] == min1 and cnt1 == 1) else min1
+                            mincol = min(mincol, cols[i] + rule_dx[k])
+                            mv_split[i] = 1 if sp_ else 0
+                            mv_shift[i] = mincol - pad
+                            mv_known[i] = 1
+                        split = mv_split[i] != 0
+                        shift = mv_shift[i]
                         # keep the modules sorted by cell: move entry i to its place
                         j = i
                         while j > 0 and nf[j - 1] > nf[j]:
@@ -505,7 +587,7 @@ def _search(
                 # round's last, every processed bit clears), so the row is edited word-wise.
                 ends = n_proc + 1 == n
                 for i in range(n):
-                    if (fld[i] & 1) or fire[i] >= 0:
+                    if prc[i] or fire[i] >= 0:
                         continue
                     out = b_rows[ns_]
                     for t in range(w):
@@ -514,15 +596,13 @@ def _search(
                         for t in range(w):
                             out[t] &= ~proc_bits[t]
                     else:
-                        out[i // per] |= _U1 << np.uint64((i % per) * fbw)
+                        out[proc_word[i]] |= proc_mask[i]
                     b_cell[ns_] = cells[i]
                     b_rule[ns_] = -1
                     b_exact[ns_] = 1
                     b_split[ns_] = 0
                     b_dx[ns_] = 0
                     ns_ += 1
-            for i in range(n):
-                grid[cells[i]] = bases[b, cells[i]]
         b_count[nb_] = ns_
         u_end = u
         # -- hashes, and prefetches of the slots and of the rows they point at --------------
@@ -616,6 +696,24 @@ class CompiledSpace:
                 dx, dy = (int(v) for v in DIRECTIONS[rule.move])
                 if rule.cells.get((dx, dy)) != frozenset({EMPTY}):
                     raise CompileUnsupported(f"rule {rule.name} moves into a cell not tested empty")
+        # The window word (see _search): every cell some rule tests, one-hot category fields.
+        win = sorted({o for o in offs})
+        field = n_cats + 1  # the categories and "outside the frame"
+        if len(win) * field <= 64:
+            reject = []
+            for k in range(len(starts) - 1):
+                bad = 0
+                for j in range(starts[k], starts[k + 1]):
+                    pos = win.index(offs[j]) * field
+                    bad |= (((1 << field) - 1) & ~masks[j]) << pos
+                reject.append(bad)
+            self.win_off = np.array(win, np.int64)
+            self.win_reject = np.array(reject, np.uint64)
+            window = 1 | n_cats << 8 | field << 16
+        else:
+            self.win_off = np.zeros(0, np.int64)
+            self.win_reject = np.zeros(0, np.uint64)
+            window = n_cats << 8
         self.test_start = np.array(starts, np.int64)
         self.test_off = np.array(offs, np.int64)
         self.test_mask = np.array(masks, np.uint64)
@@ -636,7 +734,7 @@ class CompiledSpace:
             solid = np.unpackbits(bits, bitorder="little")[: ex.fbits].astype(bool)
             bases[r, solid] = 1  # OBSTACLE
         self.bases = bases
-        self.prm = np.zeros(19, np.int64)
+        self.prm = np.zeros(21, np.int64)
         p = self.prm
         p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = (
             self.n_words,
@@ -649,6 +747,8 @@ class CompiledSpace:
         p[P_INVARIANT], p[P_EAST], p[P_RX] = int(ex.zones.invariant), ex.zones.east, ex.rx
         p[P_FX_LO], p[P_N_FX], p[P_CODE_WORD], p[P_PER_WORD] = fx_lo, len(fx_range), code_word, per
         p[P_PREFETCH] = 1
+        p[P_WINDOW] = window
+        p[P_MARGIN] = max([abs(o) for o in offs], default=0)
 
     @property
     def key_bytes(self) -> int:
@@ -712,12 +812,23 @@ class CompiledSpace:
         ctr = np.array([1, 0, 0, 0, 0, 0], np.int64)
         complete = True
         budget = 1 << 16
+        # A call that expands nothing (budget 0): numba loads the compiled kernel from its cache
+        # on a process's first call, which is not search time; it is timed apart.
+        t_load = time.perf_counter()
+        _search(
+            self.prm, ctr, 0, states, table, parent, via_cell, via_rule, via_exact, flags,
+            edge_start, edge_dst, edge_info, self.test_start, self.test_off,
+            self.test_mask, self.rule_off, self.rule_dx, self.rule_moves, self.rule_set, self.bases,
+            self.win_off, self.win_reject,
+        )  # fmt: skip
+        load_seconds = time.perf_counter() - t_load
         last = t0
         while True:
             status = _search(
                 self.prm, ctr, budget, states, table, parent, via_cell, via_rule, via_exact, flags,
                 edge_start, edge_dst, edge_info, self.test_start, self.test_off,
                 self.test_mask, self.rule_off, self.rule_dx, self.rule_moves, self.rule_set, self.bases,
+                self.win_off, self.win_reject,
             )  # fmt: skip
             if status == _DONE:
                 break
@@ -775,7 +886,7 @@ class CompiledSpace:
         del table
         indptr = edge_start[: ns + 1]
         info = edge_info[:ne]
-        seconds = time.perf_counter() - t0
+        seconds = time.perf_counter() - t0 - load_seconds
         return Exploration(
             rules=self.explorer.rules,
             shape=self.explorer.shape,
@@ -796,7 +907,7 @@ class CompiledSpace:
             seconds=seconds,
             bytes_per_state=used / max(1, ns),
             expanded=int(ctr[3]),
-            info={"key_bytes": self.key_bytes, "held_bytes": held},
+            info={"key_bytes": self.key_bytes, "held_bytes": held, "load_seconds": load_seconds},
             edge_indptr=indptr,
             edge_weight=(info, 1),
             all_exact=int(ctr[5]) == 0,

@@ -37,7 +37,7 @@ class Exploration:
     complete: bool  # False when max_states stopped the search
     via_exact: Sequence[int]  # 1 when the BFS tree edge into the state is exact (see Explorer.successors)
     edge_exact: Sequence[int]  # 1 for an exact edge, 0 for one of the over-approximated pair
-    seconds: float
+    seconds: float  # wall seconds of the search (compiled: less the kernel load, info["load_seconds"])
     bytes_per_state: float
     expanded: int = 0
     info: dict = field(default_factory=dict)

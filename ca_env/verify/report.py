@@ -78,8 +78,8 @@ class VerifyResult:
     complete: bool
     exact: bool  # no over-approximated step was needed (see Explorer.successors)
     verdicts: dict[str, str]
-    seconds: float
-    states_per_second: float
+    seconds: float  # the search and the cycle analysis, wall clock
+    states_per_second: float  # states over the search's seconds alone (Exploration.seconds)
     bytes_per_state: float
     traces: dict[str, Trace] = field(default_factory=dict)
     terrain_obj: Terrain | None = field(default=None, repr=False)
