@@ -59,6 +59,12 @@ def _is_module(c):
 @nb.njit(cache=True)
 def is_legal(cells, b, z, gx, gy, d):
     """Whether direction ``d`` is a legal move for the module at window cell (gx, gy)."""
+    return _is_legal(cells, b, z, gx, gy, d)
+
+
+@nb.njit(inline="always")
+def _is_legal(cells, b, z, gx, gy, d):
+    """:func:`is_legal`, inlined into the callers that run it once a move."""
     if d == 0:
         return True
     dx = _DIRS[d, 0]
@@ -519,6 +525,7 @@ def execute_in_order(cells, pos, state, stats, x0, y0, b, order, actions, new_st
     longer legal when its turn comes is skipped (and counted); a state change still applies.
     Returns the number of executed moves or state changes.
     """
+    logging = log.shape[1] > 0  # the RL step passes an empty log: no call per move then
     done = 0
     for step in range(order.shape[0]):
         i = order[step]
@@ -529,13 +536,14 @@ def execute_in_order(cells, pos, state, stats, x0, y0, b, order, actions, new_st
         if d != 0:
             gx = pos[b, i, 0] - x0[b]
             gy = pos[b, i, 1] - y0
-            if not is_legal(cells, b, pos[b, i, 2], gx, gy, d):
+            if not _is_legal(cells, b, pos[b, i, 2], gx, gy, d):
                 stats[b, S_SKIPPED] += 1
                 d = 0
                 if s < 0:
                     continue
         apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
-        _log(log, stats, b, rnd, step, i, d)
+        if logging:
+            _log(log, stats, b, rnd, step, i, d)
         done += 1
     return done
 
