@@ -417,6 +417,13 @@ def check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack):
     if stats[b, S_DIRTY] == 0 and stats[b, S_COMPONENTS] == 1:
         return
     count, largest = world_components(cells, pos, x0, y0, b, wpos, stack)
+    book_pieces(stats, b, count, largest, rnd)
+
+
+@nb.njit(inline="always")
+def book_pieces(stats, b, count, largest, rnd):
+    """Record world b's piece count after a connectivity check in round ``rnd``: a change from
+    one piece to several is a split; the first split's round is kept."""
     stats[b, S_DIRTY] = 0
     if count != 1:
         if stats[b, S_COMPONENTS] == 1:
@@ -473,16 +480,9 @@ def end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, ch
             count, largest = world_components(cells, pos, x0, y0, b, wpos, stack)
         else:
             count, largest = 1, pos.shape[1]
-        stats[b, S_DIRTY] = 0
         if count == 1:
             stats[b, S_CONNECTED_ROUNDS] += 1
-        else:
-            if stats[b, S_COMPONENTS] == 1:
-                stats[b, S_SPLITS] += 1
-            if stats[b, S_SPLIT] < 0:
-                stats[b, S_SPLIT] = rnd
-        stats[b, S_COMPONENTS] = count
-        stats[b, S_LARGEST] = largest
+        book_pieces(stats, b, count, largest, rnd)
     n = pos.shape[1]
     width = cells.shape[3]
     height = cells.shape[2]
