@@ -13,9 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import statistics
 import time
 from pathlib import Path
+
+from tqdm.auto import tqdm
 
 from ca_env.runtime.runner import RunConfig, run_messages
 
@@ -42,18 +45,22 @@ def core_row(rules: str, shape: str, rounds: int, runs: int, scheduler: str) -> 
     }
 
 
-def message_row(label: str, base: RunConfig, runs: int, budget: float, sink) -> dict:
+def message_row(label: str, base: RunConfig, runs: int, budget: float, sink, pool=None) -> dict:
+    """``runs`` seeds of ``base`` (in worker processes when ``pool`` is given), or as many as
+    fit in ``budget`` seconds."""
     t0 = time.time()
     results = []
-    for seed in range(runs):
-        if results and time.time() - t0 > budget:
-            break
-        cfg = RunConfig(**{**base.__dict__, "seed": seed})
-        r = run_messages(cfg)
-        results.append(r)
-        if sink:
-            sink.write(json.dumps({"row": label, **r}) + "\n")
-            sink.flush()
+    configs = (RunConfig(**{**base.__dict__, "seed": seed}) for seed in range(runs))
+    done = pool.imap(run_messages, configs, chunksize=4) if pool else map(run_messages, configs)
+    with tqdm(total=runs, desc=label, leave=False, disable=None) as bar:
+        for r in done:
+            results.append(r)
+            bar.update()
+            if sink:
+                sink.write(json.dumps({"row": label, **r}) + "\n")
+                sink.flush()
+            if time.time() - t0 > budget:
+                break
     n = len(results)
     return {
         "rules": base.rules,
@@ -65,6 +72,7 @@ def message_row(label: str, base: RunConfig, runs: int, budget: float, sink) -> 
         "velocity": statistics.mean(r["velocity"] for r in results),
         "messages_per_move": statistics.mean(r["messages_per_move"] for r in results),
         "lock_waits_per_move": statistics.mean(r["lock_waits_per_move"] for r in results),
+        "max_components": max(r["components"] for r in results),
         "incomplete": sum(1 for r in results if not r["completed"]),
         "stalled": sum(1 for r in results if r["stalled_rounds"] >= 10),
         "rejected": sum(r["rejected_moves"] for r in results),
@@ -87,10 +95,17 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=float("inf"), help="seconds per message-runtime row")
     ap.add_argument("--rules", default="five,eight,twentytwo")
     ap.add_argument("--sizes", default="10x5,20x10")
-    ap.add_argument("--parts", default="async,faults,meta")
+    ap.add_argument("--parts", default="async,faults,meta,flood")
+    ap.add_argument("--flood-runs", type=int, default=200, help="runs of each flood-check row")
     ap.add_argument("--out", help="append every run's JSON here")
+    ap.add_argument("--workers", type=int, default=1, help="processes for the message-runtime runs")
     args = ap.parse_args()
     sink = open(args.out, "a") if args.out else None  # noqa: SIM115
+    pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 else None
+
+    def row(label: str, cfg: RunConfig) -> dict:
+        return message_row(label, cfg, args.runs, args.budget, sink, pool)
+
     rows = []
     parts = args.parts.split(",")
     for shape in args.sizes.split(","):
@@ -100,10 +115,10 @@ def main() -> None:
                 for sched in ("round-robin", "async"):
                     rows.append(core_row(rules, shape, rounds, args.runs, sched))
                 base = RunConfig(rules=rules, shape=shape, rounds=rounds)
-                rows.append(message_row("messages sync", base, args.runs, args.budget, sink))
+                rows.append(row("messages sync", base))
                 if shape == "10x5":
                     nosync = RunConfig(rules=rules, shape=shape, rounds=rounds, sync=False)
-                    rows.append(message_row("messages no-sync", nosync, args.runs, args.budget, sink))
+                    rows.append(row("messages no-sync", nosync))
             print_rows(rows[-4:])
     if "faults" in parts:
         for label, cfg in (
@@ -112,12 +127,19 @@ def main() -> None:
             ("loss 1%", RunConfig(shape="10x5", rounds=40, loss=0.01)),
             ("loss 5%", RunConfig(shape="10x5", rounds=40, loss=0.05)),
         ):
-            rows.append(message_row(f"messages sync, {label}", cfg, args.runs, args.budget, sink))
+            rows.append(row(f"messages sync, {label}", cfg))
+            print_rows(rows[-1:])
+    if "flood" in parts:  # the collapsed sense flood against the hop-by-hop one, same seeds
+        for flood in ("collapsed", "hops"):
+            cfg = RunConfig(shape="10x5", rounds=30, flood=flood)
+            rows.append(
+                message_row(f"messages sync, flood {flood}", cfg, args.flood_runs, args.budget, sink, pool)
+            )
             print_rows(rows[-1:])
     if "meta" in parts:
         for shape in ("10x5",):
             cfg = RunConfig(shape=shape, rounds=30, meta=True)
-            rows.append(message_row("messages sync, 2x2 meta-modules", cfg, args.runs, args.budget, sink))
+            rows.append(row("messages sync, 2x2 meta-modules", cfg))
             print_rows(rows[-1:])
     print("\n## all rows")
     print_rows(rows)
@@ -125,7 +147,15 @@ def main() -> None:
 
 def print_rows(rows: list[dict]) -> None:
     cols = ["rules", "shape", "runtime", "runs", "rounds", "splits", "velocity", "messages_per_move"]
-    cols += ["lock_waits_per_move", "incomplete", "stalled", "rejected", "lost", "physical_modules"]
+    cols += [
+        "lock_waits_per_move",
+        "max_components",
+        "incomplete",
+        "stalled",
+        "rejected",
+        "lost",
+        "physical_modules",
+    ]
     cols += ["sub_moves_per_move", "seconds"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

@@ -44,13 +44,17 @@ def test_physics_legal_moves_agree_with_the_core_on_every_3x3() -> None:
             assert phys.legal(0, d) == bool(mask >> d & 1), (combo, d)
 
 
+@pytest.mark.parametrize("flood", ["collapsed", "hops"])
 @pytest.mark.parametrize("rules", ["five", "eight", "twentytwo"])
-def test_sequential_runtime_agrees_with_core_move_by_move(rules: str) -> None:
+def test_sequential_runtime_agrees_with_core_move_by_move(rules: str, flood: str) -> None:
     """One module active at a time, in the core's round-robin order: the same moves."""
     rounds = 15
     sim = Simulator(load_rules(rules), shape="5x3", seed=3, log_capacity=10000)
     sim.run(rounds)
-    rt = Runtime(RunConfig(rules=rules, shape="5x3", rounds=rounds, seed=3, schedule="sequential", log=True))
+    cfg = RunConfig(
+        rules=rules, shape="5x3", rounds=rounds, seed=3, schedule="sequential", log=True, flood=flood
+    )
+    rt = Runtime(cfg)
     out = rt.run()
     core_log = [tuple(int(v) for v in row) for row in sim.logged_moves(0)]
     assert rt.log == core_log
@@ -102,3 +106,37 @@ def test_cli_messages_runtime_json_keys(capsys) -> None:
     for key in ("splits", "velocity", "messages_per_move", "lock_waits_per_move"):
         assert key in out
     assert out["backend"] == "asyncio"
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_collapsed_flood_reaches_the_modules_the_hop_by_hop_flood_reaches(seed: int) -> None:
+    """On a lattice that holds still, with time enough for every report, both floods hear from
+    the same modules (a crashed one included, which drops what it is sent), over the same links."""
+    heard = {}
+    for flood in ("collapsed", "hops"):
+        rt = Runtime(RunConfig(shape="7x4", rounds=1, seed=seed, flood=flood, sense_timeout=1e9))
+        dead = 7 * 1 + 3  # inside the block: floods must go round it
+        rt.modules[dead].crashed = True
+        rt.flood.crashed[dead] = True
+        origin = rt.modules[7 * 2 + 2 + seed]
+        origin.wake()
+        rt.loop.run_until(lambda: False, max_time=1e8)  # every hop, not the sense time-out
+        heard[flood] = set(origin.reports)
+        assert dead not in origin.reports
+        assert rt.loop.by_kind[P.SENSE] > 0 and rt.loop.by_kind[P.REPORT] > 0
+    assert heard["collapsed"] == heard["hops"]
+
+
+def test_a_crashed_module_is_found_through_its_docked_neighbours_and_suspected() -> None:
+    """A crashed module never reports, but the modules docked to it name it, so a rule that
+    tests its cell asks it for its lock, times out and after ``strikes`` misses suspects it:
+    turns go on (no run stops short) instead of aborting forever on an unknown body."""
+    outs = [run_messages(RunConfig(shape="10x5", rounds=40, seed=s, crash=1)) for s in (8, 11)]
+    for out in outs:
+        assert out["completed"] and out["crashed"] == 1
+        assert out["lock_timeouts"] >= RunConfig.strikes and out["suspicions"] > 0
+        assert out["splits_held_by_dead"] <= out["splits"]
+    obstacle = run_messages(RunConfig(shape="10x5", rounds=40, seed=8, crash=1, dead_as="obstacle"))
+    assert obstacle["completed"] and obstacle["suspicions"] > 0
+    with pytest.raises(ValueError, match="dead_as"):
+        Runtime(RunConfig(dead_as="ghost"))

@@ -22,6 +22,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         loss=getattr(args, "loss", 0.0),
         crash=getattr(args, "crash", 0),
         meta=getattr(args, "meta", False),
+        dead_as=getattr(args, "dead_as", "module"),
+        flood=getattr(args, "flood", "collapsed"),
     )
 
 
@@ -67,3 +69,15 @@ def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--crash", type=int, default=0, help="messages runtime: modules that crash at round 10")
     p.add_argument("--meta", action="store_true", help="messages runtime: each cell is a 2x2 meta-module")
+    p.add_argument(
+        "--dead-as",
+        default="module",
+        choices=["module", "obstacle"],
+        help="messages runtime: what the rules see in a module suspected dead",
+    )
+    p.add_argument(
+        "--flood",
+        default="collapsed",
+        choices=["collapsed", "hops"],
+        help="messages runtime: the sense flood in one compiled step, or one event per hop (reference)",
+    )

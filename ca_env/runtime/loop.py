@@ -11,10 +11,20 @@ from __future__ import annotations
 
 import heapq
 import random
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
+import numpy as np
+
 from ca_env.runtime.protocol import PLAN
+
+
+def _exponentials(seed: int, chunk: int = 1 << 14) -> Iterator[float]:
+    """An endless stream of standard exponential draws, made by numpy a chunk at a time (the
+    sense flood takes a few hundred per turn; one Python call each would be most of a run)."""
+    gen = np.random.Generator(np.random.PCG64(seed))
+    while True:
+        yield from gen.standard_exponential(chunk).tolist()
 
 
 class EventLoop:
@@ -22,6 +32,7 @@ class EventLoop:
 
     def __init__(self, seed: int, delay_mean: float = 1.0, loss: float = 0.0, hop_cost: int = 1) -> None:
         self.rng = random.Random(seed)
+        self.exponential = _exponentials(seed)  # standard exponential draws: next(loop.exponential)
         self.now = 0.0
         self.delay_mean = delay_mean
         self.loss = loss
@@ -62,9 +73,16 @@ class EventLoop:
                     self.lost += 1
                     return
         delay = 0.0
+        draw = self.exponential
         for _ in range(hops):
-            delay += rng.expovariate(1.0)
+            delay += next(draw)
         self.call_at(self.now + delay * self.delay_mean, deliver, msg)
+
+    def count(self, kind: int, hops: int) -> None:
+        """Count ``hops`` messages of ``kind`` sent without an event each (a collapsed flood)."""
+        cost = hops * self.hop_cost
+        self.messages += cost
+        self.by_kind[kind] = self.by_kind.get(kind, 0) + cost
 
     def run_until(self, stop: Callable[[], bool], max_time: float = float("inf")) -> None:
         """Run events in time order until ``stop()`` holds, the queue empties or ``max_time``."""

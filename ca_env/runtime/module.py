@@ -39,6 +39,10 @@ UNSEEN_MODULE = -1  # a body is sensed there but did not report (its state is un
 IDLE, SENSING, WAITING, LOCKING, ACTING = range(5)
 
 
+def _is_body(category: int) -> bool:
+    return category >= MODULE or category == UNSEEN_MODULE
+
+
 def match_first(compiled: list, category_at) -> int:
     """First rule whose tests all hold on a partial view (see UNKNOWN / UNSEEN_MODULE)."""
     for k, tests in enumerate(compiled):
@@ -90,6 +94,7 @@ class Module:
         "crashed",
         "suspects",
         "strikes",
+        "places",
         "receive",
     )
 
@@ -116,6 +121,7 @@ class Module:
         self.crashed = False
         self.suspects: dict[int, tuple[float, tuple[int, int]]] = {}  # id -> (until, last place)
         self.strikes: dict[int, int] = {}
+        self.places: dict[int, tuple[int, int]] = {}  # where the modules to lock were seen
         handlers = (
             self._on_sense,
             self._on_report,
@@ -170,9 +176,32 @@ class Module:
         self.q += 1
         self.phase = SENSING
         self.reports = {self.id: (self.pos, self.state, self.turns, self.rt.physics.sense(self.id), 0)}
-        self.last_seen[self.id] = self.q
-        self._forward(self.id, self.q, self.pos, 0, -1)
+        if self.rt.cfg.flood == "hops":
+            self.last_seen[self.id] = self.q
+            self._forward(self.id, self.q, self.pos, 0, -1)
+        else:
+            self._flood_at_once()
         self.rt.loop.call_later(self.rt.cfg.sense_timeout, self._sense_done, self.q)
+
+    def _flood_at_once(self) -> None:
+        """The sense flood in one compiled step (``flood="collapsed"``, ``runtime.flood``): the
+        same hops, delays, losses and message counts as ``flood="hops"``, read from the lattice
+        as it is when the flood starts."""
+        rt = self.rt
+        loop = rt.loop
+        flood = rt.flood
+        n, sent, returned, lost = flood.run(
+            rt.physics, self.id, rt.cfg.sense_timeout, loop.delay_mean, loop.loss
+        )
+        modules = rt.modules
+        sense = rt.physics.sense
+        reports = self.reports
+        for m, d in zip(flood.ids[:n].tolist(), flood.depths[:n].tolist(), strict=True):
+            other = modules[m]
+            reports[m] = (other.pos, other.state, other.turns, sense(m), d)
+        loop.count(P.SENSE, sent)
+        loop.count(P.REPORT, returned)
+        loop.lost += lost
 
     def _on_sense(self, msg: tuple) -> None:
         _, src, origin, q, oxy, hops = msg
@@ -191,23 +220,57 @@ class Module:
             self.reports[src] = (xy, state, turns, sensed, hops)
 
     def _view(self, entries: dict[int, tuple]):
-        """``category_at(dx, dy)`` on what ``entries`` (id -> (xy, state, ..., sensed, ...)) said."""
+        """``(category_at(dx, dy), ids)`` on what ``entries`` (id -> (xy, state, turns, sensed,
+        hops)) said: a reporting module's own word for its cell, else the sensing of a reporting
+        module next to it, else UNKNOWN; ``ids`` maps offsets to the modules that reported there.
+        Cells are worked out when a rule first tests them (most rules fail on their first cells)."""
         x0, y0 = self.pos
+        ids: dict[tuple[int, int], int] = {}
+        at: dict[tuple[int, int], tuple] = {}
+        for j, e in entries.items():
+            off = (e[0][0] - x0, e[0][1] - y0)
+            ids[off] = j
+            at[off] = e
+        sensed_module = MODULE if self.rt.rules.num_states == 1 else UNSEEN_MODULE
         cats: dict[tuple[int, int], int] = {}
-        single_state = self.rt.rules.num_states == 1
-        for xy, state, *_rest in entries.values():
-            cats[(xy[0] - x0, xy[1] - y0)] = MODULE + state
-        for xy, _state, *rest in entries.values():
-            sensed = rest[-2] if len(rest) == 3 else rest[-1]
-            for (mx, my), c in zip(MOORE, sensed, strict=True):
-                off = (xy[0] + mx - x0, xy[1] + my - y0)
-                if off in cats:
-                    continue
-                if c >= MODULE:
-                    cats[off] = MODULE if single_state else UNSEEN_MODULE
-                else:
-                    cats[off] = c
-        return lambda dx, dy: cats.get((dx, dy), UNKNOWN), cats
+        if self.rt.cfg.dead_as == "obstacle":  # a body suspected dead is terrain to the rules
+            now = self.rt.loop.now
+            for until, (x, y) in self.suspects.values():
+                if until > now and (x - x0, y - y0) not in ids:
+                    cats[(x - x0, y - y0)] = OBSTACLE
+
+        def category_at(dx: int, dy: int) -> int:
+            c = cats.get((dx, dy))
+            if c is not None:
+                return c
+            e = at.get((dx, dy))
+            if e is not None:
+                c = MODULE + e[1]
+            else:
+                c = UNKNOWN
+                for k, (mx, my) in enumerate(MOORE):
+                    e = at.get((dx - mx, dy - my))
+                    if e is not None:
+                        c = e[3][k]
+                        if c >= MODULE:
+                            c = sensed_module
+                        break
+            cats[(dx, dy)] = c
+            return c
+
+        def id_at(dx: int, dy: int) -> int | None:
+            """Who is in that cell: its own report, else the connector of a reporting module
+            docked to it (a body that did not report is still known by its neighbours)."""
+            j = ids.get((dx, dy))
+            if j is not None:
+                return j
+            for f, (fx, fy) in enumerate(FACES):
+                e = at.get((dx - fx, dy - fy))
+                if e is not None and e[3][8 + f] >= 0:
+                    return e[3][8 + f]
+            return None
+
+        return category_at, id_at
 
     def _sense_done(self, q: int) -> None:
         if q != self.q or self.phase != SENSING:
@@ -234,14 +297,13 @@ class Module:
                 rt.loop.call_later(rt.cfg.watch_timeout, self._watch_timeout, self.q)
                 return
         # -- 3. match
-        category_at, cats = self._view(self.reports)
+        category_at, id_at = self._view(self.reports)
         k = match_first(rt.compiled, category_at)
         if k < 0 or (rt.rules.rules[k].move == 0 and rt.rules.rules[k].set_state < 0):
             self._finish()
             return
         # -- 4. lock the cells the rule tested, with their owners, in increasing id order
-        ids = {(xy[0] - self.pos[0], xy[1] - self.pos[1]): j for j, (xy, *_r) in self.reports.items()}
-        need = self._owners(k, cats, ids, now)
+        need = self._owners(k, category_at, id_at, now)
         if need is None:
             rt.stats["intruders"] += 1
             self._finish(aborted=True)
@@ -254,25 +316,31 @@ class Module:
         self.phase = LOCKING
         self._acquire_next()
 
-    def _owners(self, k: int, cats: dict, ids: dict, now: float) -> set[int] | None:
+    def _owners(self, k: int, category_at, id_at, now: float) -> set[int] | None:
         """The modules to lock for rule k: the occupant of every tested cell, and for a tested
         cell with no module every module that could move into it (its 3x3); None when one of
-        them is a body whose id is unknown (a module that did not report)."""
+        them is a body whose id nobody told (no report, no reporting module docked to it).
+        A body that did not report but is known by a docked neighbour is asked for its lock
+        like the others: if it has crashed, the lock times out and strikes it (``_suspect``)."""
         dead = {xy for until, xy in self.suspects.values() if until > now}
         x0, y0 = self.pos
         need = {self.id}
         for dx, dy in self.rt.tested[k]:
-            if (dx, dy) in ids:
-                cells = ((dx, dy),)
-            else:
+            if _is_body(category_at(dx, dy)):  # the tested cell's occupant
+                cells: tuple[tuple[int, int], ...] = ((dx, dy),)
+            else:  # whoever could move into it
                 cells = tuple((dx + mx, dy + my) for mx, my in MOORE)
             for c in cells:
-                j = ids.get(c)
-                if j is not None:
-                    if not self._suspected(j, now):
-                        need.add(j)
-                elif cats.get(c, UNKNOWN) in (UNSEEN_MODULE, MODULE) and (c[0] + x0, c[1] + y0) not in dead:
-                    return None
+                if not _is_body(category_at(*c)):
+                    continue
+                place = (c[0] + x0, c[1] + y0)
+                j = id_at(*c)
+                if j is None:
+                    if place not in dead:
+                        return None
+                elif not self._suspected(j, now):
+                    need.add(j)
+                    self.places[j] = place
         return need
 
     def _suspected(self, j: int, now: float) -> bool:
@@ -347,7 +415,7 @@ class Module:
             self._all_locked()
             return
         j = self.lockset[self.idx]
-        hops = self.reports[j][4] if j in self.reports else 1
+        hops = self.reports[j][4] if j in self.reports else self._hops(self.places[j])
         self._send(j, (P.LOCK_REQ, self.id, self.req, hops), hops)
         self.rt.loop.call_later(self.rt.cfg.lock_timeout, self._lock_timeout, self.req, self.idx)
 
@@ -370,10 +438,10 @@ class Module:
         j = self.lockset[idx]
         self.strikes[j] = self.strikes.get(j, 0) + 1
         if self.strikes[j] >= rt.cfg.strikes:
-            self._suspect(j, self.reports[j][0])
+            self._suspect(j, self.places[j])
             self.strikes.pop(j)
         # give up this turn: return what is held, cancel the pending request, back off
-        self._send(j, (P.UNLOCK, self.id, req), self.reports[j][4] if j in self.reports else 1)
+        self._send(j, (P.UNLOCK, self.id, req), self._hops(self.places[j]))
         self._release_all()
         self._finish(aborted=True)
 
@@ -389,9 +457,8 @@ class Module:
         moved_away = {xy for xy, _s, _sn in self.granted.values()}
         merged = {j: e for j, e in merged.items() if e[0] not in moved_away}
         merged.update({j: (xy, st, 0, sn, 0) for j, (xy, st, sn) in self.granted.items()})
-        category_at, cats = self._view(merged)
-        ids = {(xy[0] - self.pos[0], xy[1] - self.pos[1]): j for j, (xy, *_r) in merged.items()}
-        need = self._owners(self.rule, cats, ids, rt.loop.now)
+        category_at, id_at = self._view(merged)
+        need = self._owners(self.rule, category_at, id_at, rt.loop.now)
         if need is None or not need <= set(self.granted):
             rt.stats["intruders"] += 1  # the neighbourhood changed before it was locked
             self._release_all()

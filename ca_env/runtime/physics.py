@@ -9,12 +9,15 @@ from __future__ import annotations
 
 from collections import deque
 
+import numpy as np
+
 from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
 from ca_env.core.terrain import Terrain
 
 Cell = tuple[int, int]
 STEP: tuple[tuple[int, int], ...] = tuple((int(dx), int(dy)) for dx, dy in DIRECTIONS)
 FACES: tuple[Cell, ...] = ((0, 1), (1, 0), (0, -1), (-1, 0))
+GRID_PAD = 16  # free cells kept round the robot in Physics.grid (a flood reaches at most ~8)
 MOORE: tuple[Cell, ...] = tuple((dx, dy) for dy in (1, 0, -1) for dx in (-1, 0, 1) if (dx, dy) != (0, 0))
 
 
@@ -29,6 +32,12 @@ class Physics:
         if len(self.at) != len(self.pos):
             raise ValueError("two modules share a cell")
         self._solid: dict[Cell, bool] = {}  # memo of terrain.is_obstacle (the terrain is static)
+        self._sensed: dict[int, tuple[int, ...]] = {}  # memo of sense(), dropped round each move
+        # the same occupancy as ``at``, as an array for the compiled sense flood (runtime.flood):
+        # grid[y - grid_y0, x - grid_x0] is the module id there or -1, with GRID_PAD cells of room
+        self.grid = np.empty((0, 0), dtype=np.int64)
+        self.grid_x0 = self.grid_y0 = 0
+        self._regrid()
         self.moves = 0
         self.rejected = 0
         self.state_changes = 0
@@ -50,13 +59,20 @@ class Physics:
 
     def sense(self, module: int) -> tuple[int, ...]:
         """What a module's own sensors see: the categories of its 8 surrounding cells (MOORE order),
-        reduced to empty / obstacle / module (sensors see bodies, not states)."""
+        reduced to empty / obstacle / module (sensors see bodies, not states), then who is docked
+        on each of its 4 face connectors (FACES order, -1 for none): 12 numbers."""
+        memo = self._sensed.get(module)
+        if memo is not None:
+            return memo
         x, y = self.pos[module]
         out = []
         for dx, dy in MOORE:
             c = self.category(x + dx, y + dy)
             out.append(MODULE if c >= MODULE else c)
-        return tuple(out)
+        for dx, dy in FACES:
+            out.append(self.at.get((x + dx, y + dy), -1))
+        memo = self._sensed[module] = tuple(out)
+        return memo
 
     def legal(self, module: int, d: int) -> bool:
         """The three motion primitives of rules.md, read literally (as tests/reference_sim.py)."""
@@ -102,8 +118,36 @@ class Physics:
         del self.at[(x, y)]
         self.pos[module] = (x + dx, y + dy)
         self.at[self.pos[module]] = module
+        self._forget_sensing(x, y)
+        self._forget_sensing(x + dx, y + dy)
+        nx, ny = x + dx - self.grid_x0, y + dy - self.grid_y0
+        rows, cols = self.grid.shape
+        if min(nx, ny, cols - 1 - nx, rows - 1 - ny) < GRID_PAD // 2:
+            self._regrid()
+        else:
+            self.grid[y - self.grid_y0, x - self.grid_x0] = -1
+            self.grid[ny, nx] = module
         self.moves += 1
         return True
+
+    def _regrid(self) -> None:
+        xs = [x for x, _ in self.pos]
+        ys = [y for _, y in self.pos]
+        self.grid_x0, self.grid_y0 = min(xs) - GRID_PAD, min(ys) - GRID_PAD
+        self.grid = np.full(
+            (max(ys) - self.grid_y0 + GRID_PAD + 1, max(xs) - self.grid_x0 + GRID_PAD + 1), -1
+        )
+        for i, (x, y) in enumerate(self.pos):
+            self.grid[y - self.grid_y0, x - self.grid_x0] = i
+
+    def _forget_sensing(self, x: int, y: int) -> None:
+        """A body came or went at (x, y): the modules round it and on it sense something new."""
+        sensed = self._sensed
+        sensed.pop(self.at.get((x, y), -1), None)
+        for dx, dy in MOORE:
+            m = self.at.get((x + dx, y + dy))
+            if m is not None:
+                sensed.pop(m, None)
 
     def set_state(self, module: int, s: int) -> None:
         self.state[module] = s

@@ -12,6 +12,7 @@ from ca_env.core.rng import PyRng, seed_states
 from ca_env.core.terrain import parse_terrain
 from ca_env.rulelang import RuleSet, load_rules
 from ca_env.runtime import protocol as P
+from ca_env.runtime.flood import Flood
 from ca_env.runtime.loop import EventLoop
 from ca_env.runtime.meta import HOPS_PER_CELL_HOP, MODULES_PER_CELL, MetaCells
 from ca_env.runtime.module import Module, compile_rules
@@ -46,6 +47,8 @@ class RunConfig:
     delay_mean: float = 1.0  # mean per-hop message delay (exponential)
     relay_margin: int = 1  # the flood also travels this many cells beyond the window, to reach
     # modules that touch the window only round its edge
+    flood: str = "collapsed"  # collapsed: a sense flood is computed in one step, its hops sampled
+    # and counted one by one; hops: one event per hop (the reference; slower, same protocol)
     sense_timeout: float = 30.0  # how long a sense flood collects reports
     lock_timeout: float = 40.0  # wait for one grant / a helper before giving the turn up
     lease: float = 120.0  # a grant not released by then expires
@@ -56,6 +59,8 @@ class RunConfig:
     loss: float = 0.0  # probability that one hop loses a message
     crash: int = 0  # modules that crash (stop answering) ...
     crash_round: int = 10  # ... once this many rounds are done
+    dead_as: str = "module"  # what the rules see in a module suspected dead: module (a body that
+    # never moves) or obstacle (terrain: the rule sets that climb obstacles climb over it)
     max_time_factor: float = 10.0  # give up (a deadlock) after rounds * (sleep + 2 sense) * this
     meta: bool = False  # each lattice cell is a 2x2 meta-module (ca_env.runtime.meta)
     log: bool = False  # keep (round, step, module, rule) for each fired rule (sequential only)
@@ -68,6 +73,10 @@ class Runtime:
     def __init__(self, cfg: RunConfig, rules: RuleSet | None = None) -> None:
         self.cfg = cfg
         self.rules = rules if rules is not None else load_rules(cfg.rules)
+        if cfg.dead_as not in ("module", "obstacle"):
+            raise ValueError(f"dead_as must be 'module' or 'obstacle', got {cfg.dead_as!r}")
+        if cfg.flood not in ("collapsed", "hops"):
+            raise ValueError(f"flood must be 'collapsed' or 'hops', got {cfg.flood!r}")
         self.compiled = compile_rules(self.rules)
         self.tested = [sorted(o for o in r.cells if o != (0, 0)) for r in self.rules.rules]
         parts = [int(v) for v in cfg.shape.lower().split("x")]
@@ -84,6 +93,7 @@ class Runtime:
             for i, (p, s) in enumerate(zip(self.physics.pos, self.physics.state, strict=True))
         ]
         self.meta = MetaCells(self.modules) if cfg.meta else None
+        self.flood = Flood(cfg.seed, self.window, cfg.relay_margin, len(self.modules))
         self.n = len(self.modules)
         self.live = list(range(self.n))
         self.stats = dict.fromkeys(STAT_KEYS, 0)
@@ -98,6 +108,8 @@ class Runtime:
         self.log: list[tuple[int, int, int, int]] = []
         self.start_x = sum(p[0] for p in self.physics.pos)
         self.crashed: list[int] = []
+        self.cut_by_crash = False
+        self.splits_held_by_dead = 0
         # sequential schedule: the core's random round-robin order, one module at a time
         self._rng = PyRng(seed_states(cfg.seed, 1)[0]) if cfg.schedule == "sequential" else None
         self._order: list[int] = []
@@ -146,6 +158,8 @@ class Runtime:
         if pieces > 1:
             if self.components == 1:
                 self.splits += 1
+                if self.crashed and self.physics.components() == 1:
+                    self.splits_held_by_dead += 1  # the pieces still hang together through a dead body
             if self.split_round is None:
                 self.split_round = self.rounds_done
         self.components = pieces
@@ -158,8 +172,13 @@ class Runtime:
         victims = self.loop.rng.sample(range(self.n), count)
         for i in victims:
             self.modules[i].crashed = True
+            self.flood.crashed[i] = True
         self.crashed = victims
         self.live = [i for i in range(self.n) if i not in set(victims)]
+        # a crashed module that was a cut vertex leaves the live modules in pieces at once (held
+        # only through the dead body): no protocol can prevent that, so it is counted apart
+        self.components = self.physics.components(self.live)
+        self.cut_by_crash = self.components > 1
 
     def run(self) -> dict:
         cfg = self.cfg
@@ -212,6 +231,9 @@ class Runtime:
             "lost_messages": loop.lost,
             "lock_waits_per_move": self.stats["lock_waits"] / moves,
             "crashed": len(self.crashed),
+            "cut_by_crash": self.cut_by_crash,
+            "splits_held_by_dead": self.splits_held_by_dead,
+            "components_with_dead": phys.components(),
             "meta": cfg.meta,
             "physical_modules": self.n * (MODULES_PER_CELL if cfg.meta else 1),
             "module_sub_moves": self.meta.sub_moves() if self.meta else self.fired,
