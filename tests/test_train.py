@@ -1,4 +1,5 @@
-"""Training scripts: flags from the config, a smoke run per script, same-seed determinism, resume."""
+"""Training scripts: flags from the config, a smoke run per script, same-seed determinism (one
+update, and a whole tiny run to its shipped rule file), resume."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ if str(REPO) not in sys.path:
 from ca_env.policies.checkpoint import CONFIG_MEMBER  # noqa: E402
 from ca_env.policies.learned import LearnedPolicy  # noqa: E402
 from ca_env.rulelang import load_rules  # noqa: E402
-from train import common, curriculum, maskable_ppo, ppo  # noqa: E402
+from train import common, curriculum, maskable_ppo, ppo, ship  # noqa: E402
 
 SMALL = dict(shape="3x2", num_worlds=8, n_steps=16, batch_size=256, n_epochs=1, progress_bar=False)
 
@@ -89,6 +90,34 @@ def test_same_seed_same_first_update(tmp_path: Path) -> None:
     c = _params_after_one_update(1, tmp_path, reward="local")
     assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
     assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+
+
+def _ship_tiny_run(tmp: Path, name: str) -> tuple[bytes, list[np.ndarray]]:
+    """The shipped rule file and the policy's weights of a tiny run of the shipping recipe
+    (train/benchmark/mppo_spaced_shield_r1.sh: spaced turns, local reward, width penalty), with
+    episodes short enough to end and restart inside the budget."""
+    cfg = maskable_ppo.Config(
+        **{**SMALL, "n_steps": 8}, total_timesteps=4 * 8 * 8 * 6, turns="spaced", reward="local",
+        width_penalty=1.0, max_cycles=12, gamma=0.995, stay_bias=0.0, eval_rounds=0,
+        save_path=str(tmp / name / "model.zip"), runs_dir=str(tmp / name),
+    )  # fmt: skip
+    maskable_ppo.main(cfg)
+    dst = tmp / name / "shipped" / "tiny.zip"
+    ship.ship(tmp / name / "model.zip", dst)
+    policy = LearnedPolicy.load(dst)
+    return dst.with_suffix(".rules").read_bytes(), [
+        p.detach().numpy() for p in policy.model.policy.parameters()
+    ]
+
+
+def test_same_seed_same_shipped_table(tmp_path: Path) -> None:
+    """Training is deterministic run to run, through episode restarts and several updates, down
+    to the tabulated rule file that ship.py writes (a shipped script must reproduce its file)."""
+    rules_a, weights_a = _ship_tiny_run(tmp_path, "a")
+    rules_b, weights_b = _ship_tiny_run(tmp_path, "b")
+    assert b"rule T1:" in rules_a  # the table moves somewhere: there is something to compare
+    assert rules_a == rules_b
+    assert all(np.array_equal(x, y) for x, y in zip(weights_a, weights_b, strict=True))
 
 
 def test_local_reward_averages_to_the_team_reward() -> None:

@@ -1,9 +1,11 @@
 """Training flags through tyro: the choices are enforced, a bad value is one line and exit 2,
-every existing flag (and every command in train/benchmark/*.sh) still parses, and a default
-config trains without SB3 warnings."""
+every existing flag (and every command in train/benchmark/*.sh) still parses, each shipping script
+still trains the config its checkpoint records, and a default config trains without SB3 warnings."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import re
 import shlex
 import sys
@@ -90,6 +92,42 @@ def test_benchmark_shell_scripts_still_parse() -> None:
     for script, argv in commands:
         cfg = common.parse_config(SCRIPTS[script], argv)
         assert cfg.progress_bar is False  # every committed command has --no-progress-bar
+
+
+#: train_config keys that say where a run wrote its files, not what it trained
+_PATH_KEYS = ("runs_dir", "save_path")
+
+
+def _shipping_scripts() -> list[tuple[str, str, list[str], Path]]:
+    """(script file, training script, its argv, shipped checkpoint) of every train/benchmark/*.sh
+    that trains with an SB3 script and ships into baselines/learned/."""
+    out = []
+    for sh in sorted((REPO / "train" / "benchmark").glob("*.sh")):
+        text = sh.read_text().replace("\\\n", " ")
+        train = re.search(r"train/(\w+\.py)\s+(.*)", text)
+        shipped = re.search(r"train/ship\.py\s+\S+\s+(baselines/learned/\S+\.zip)", text)
+        if train and shipped and train.group(1) in SCRIPTS:
+            out.append((sh.name, train.group(1), shlex.split(train.group(2)), REPO / shipped.group(1)))
+    return out
+
+
+def test_shipping_scripts_train_the_shipped_config() -> None:
+    """A shipping script's command resolves to the training config its checkpoint records (a
+    changed default would otherwise retrain a different network from the same command line:
+    the minibatch default went from 4096 to an eighth of the rollout, 3200 for 16 worlds of
+    10x5, and the rerun of mppo_spaced_shield_r1.sh tabulated 9 of 6,561 entries differently)."""
+    scripts = _shipping_scripts()
+    assert {sh for sh, *_ in scripts} >= {"mppo_spaced_shield_r1.sh", "mppo_sync_shield_r1.sh"}
+    for sh, script, argv, checkpoint in scripts:
+        cfg = common.parse_config(SCRIPTS[script], argv)
+        env = common.make_env(cfg)  # the minibatch default depends on the number of slots
+        cfg.batch_size = common.minibatch_size(cfg, env.num_envs)
+        env.close()
+        now = dataclasses.asdict(cfg)
+        shipped = json.loads(checkpoint.with_suffix(".json").read_text(encoding="utf-8"))["train_config"]
+        assert set(shipped) - set(now) == set(), f"{sh}: shipped config fields no flag sets any more"
+        differ = {k: (v, now[k]) for k, v in shipped.items() if k not in _PATH_KEYS and now[k] != v}
+        assert differ == {}, f"{sh}: (shipped, command's) {differ}"
 
 
 @pytest.mark.parametrize("script", ["ppo", "maskable_ppo"])
