@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing
 import statistics
 import time
@@ -39,7 +40,8 @@ def core_row(rules: str, shape: str, rounds: int, runs: int, scheduler: str) -> 
         "runs": runs,
         "rounds": rounds,
         "splits": sum(1 for r in s if r.splits),
-        "velocity": statistics.mean(r.velocity for r in s),
+        "splits_95": wilson_upper(sum(1 for r in s if r.splits), runs),
+        "velocity": interval([r.velocity for r in s]),
         "messages_per_move": None,
         "lock_waits_per_move": None,
     }
@@ -61,26 +63,60 @@ def message_row(label: str, base: RunConfig, runs: int, budget: float, sink, poo
                 sink.flush()
             if time.time() - t0 > budget:
                 break
+    return summarize(label, base.rounds, results, time.time() - t0)
+
+
+def summarize(label: str, rounds: int, results: list[dict], seconds: float | None = None) -> dict:
+    """One table row of a message-runtime row's runs: counts, and means with 95% intervals."""
     n = len(results)
+    split_runs = sum(1 for r in results if r["splits"])
     return {
-        "rules": base.rules,
-        "shape": base.shape,
+        "rules": results[0]["rules"],
+        "shape": results[0]["shape"],
         "runtime": label,
         "runs": n,
-        "rounds": base.rounds,
-        "splits": sum(1 for r in results if r["splits"]),
-        "velocity": statistics.mean(r["velocity"] for r in results),
+        "rounds": rounds,
+        "splits": split_runs,
+        "splits_95": wilson_upper(split_runs, n),
+        "velocity": interval([r["velocity"] for r in results]),
         "messages_per_move": statistics.mean(r["messages_per_move"] for r in results),
         "lock_waits_per_move": statistics.mean(r["lock_waits_per_move"] for r in results),
         "max_components": max(r["components"] for r in results),
+        "cut_by_crash": sum(1 for r in results if r.get("cut_by_crash")),
+        "held_by_dead": sum(1 for r in results if r.get("splits_held_by_dead")),
         "incomplete": sum(1 for r in results if not r["completed"]),
         "stalled": sum(1 for r in results if r["stalled_rounds"] >= 10),
         "rejected": sum(r["rejected_moves"] for r in results),
         "lost": sum(r["lost_messages"] for r in results),
         "physical_modules": results[0]["physical_modules"],
         "sub_moves_per_move": statistics.mean(r["module_sub_moves"] / max(1, r["moves"]) for r in results),
-        "seconds": round(time.time() - t0, 1),
+        "seconds": None if seconds is None else round(seconds),
     }
+
+
+def interval(values: list[float]) -> str:
+    """Mean and its 95% interval (normal approximation over runs)."""
+    m = statistics.mean(values)
+    half = 1.96 * statistics.stdev(values) / math.sqrt(len(values)) if len(values) > 1 else float("nan")
+    return f"{m:.4f} [{m - half:.4f}, {m + half:.4f}]"
+
+
+def wilson_upper(k: int, n: int, z: float = 1.96) -> str:
+    """Upper end of the 95% Wilson interval of a rate k/n, as a percentage (0 of 1000: 0.38%)."""
+    p = k / n
+    centre = p + z * z / (2 * n)
+    spread = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return f"{100 * (centre + spread) / (1 + z * z / n):.2f}%"
+
+
+def summarize_file(path: str) -> list[dict]:
+    """The rows of a ``--out`` file (every run's JSON), in the order they first appear."""
+    groups: dict[tuple, list[dict]] = {}
+    with open(path) as f:
+        for line in f:
+            r = json.loads(line)
+            groups.setdefault((r["row"], r["rules"], r["shape"]), []).append(r)
+    return [summarize(label, round(rs[0]["rounds"]), rs) for (label, _, _), rs in groups.items()]
 
 
 def fmt(v) -> str:
@@ -99,12 +135,17 @@ def main() -> None:
     ap.add_argument("--flood-runs", type=int, default=200, help="runs of each flood-check row")
     ap.add_argument("--out", help="append every run's JSON here")
     ap.add_argument("--workers", type=int, default=1, help="processes for the message-runtime runs")
+    ap.add_argument("--fault-runs", type=int, default=300, help="runs of each fault and meta-module row")
+    ap.add_argument("--summarize", metavar="JSONL", help="only print the table of an --out file")
     args = ap.parse_args()
+    if args.summarize:
+        print_rows(summarize_file(args.summarize))
+        return
     sink = open(args.out, "a") if args.out else None  # noqa: SIM115
     pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 else None
 
-    def row(label: str, cfg: RunConfig) -> dict:
-        return message_row(label, cfg, args.runs, args.budget, sink, pool)
+    def row(label: str, cfg: RunConfig, runs: int = args.runs) -> dict:
+        return message_row(label, cfg, runs, args.budget, sink, pool)
 
     rows = []
     parts = args.parts.split(",")
@@ -121,13 +162,18 @@ def main() -> None:
                     rows.append(row("messages no-sync", nosync))
             print_rows(rows[-4:])
     if "faults" in parts:
-        for label, cfg in (
-            ("crash 1", RunConfig(shape="10x5", rounds=40, crash=1)),
-            ("crash 3", RunConfig(shape="10x5", rounds=40, crash=3)),
+        faults = [
+            (f"crash 1, dead as {d}", RunConfig(rules=r, shape="10x5", rounds=40, crash=1, dead_as=d))
+            for r in ("five", "eight", "twentytwo")
+            for d in ("module", "obstacle")
+        ]
+        faults += [
+            ("crash 3, dead as module", RunConfig(shape="10x5", rounds=40, crash=3)),
             ("loss 1%", RunConfig(shape="10x5", rounds=40, loss=0.01)),
             ("loss 5%", RunConfig(shape="10x5", rounds=40, loss=0.05)),
-        ):
-            rows.append(row(f"messages sync, {label}", cfg))
+        ]
+        for label, cfg in faults:
+            rows.append(row(f"messages sync, {label}", cfg, args.fault_runs))
             print_rows(rows[-1:])
     if "flood" in parts:  # the collapsed sense flood against the hop-by-hop one, same seeds
         for flood in ("collapsed", "hops"):
@@ -139,24 +185,16 @@ def main() -> None:
     if "meta" in parts:
         for shape in ("10x5",):
             cfg = RunConfig(shape=shape, rounds=30, meta=True)
-            rows.append(row("messages sync, 2x2 meta-modules", cfg))
+            rows.append(row("messages sync, 2x2 meta-modules", cfg, args.fault_runs))
             print_rows(rows[-1:])
     print("\n## all rows")
     print_rows(rows)
 
 
 def print_rows(rows: list[dict]) -> None:
-    cols = ["rules", "shape", "runtime", "runs", "rounds", "splits", "velocity", "messages_per_move"]
-    cols += [
-        "lock_waits_per_move",
-        "max_components",
-        "incomplete",
-        "stalled",
-        "rejected",
-        "lost",
-        "physical_modules",
-    ]
-    cols += ["sub_moves_per_move", "seconds"]
+    cols = ["rules", "shape", "runtime", "runs", "rounds", "splits", "splits_95", "velocity"]
+    cols += ["messages_per_move", "lock_waits_per_move", "max_components", "cut_by_crash", "held_by_dead"]
+    cols += ["incomplete", "stalled", "rejected", "lost", "physical_modules", "sub_moves_per_move", "seconds"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:
