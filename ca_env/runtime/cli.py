@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ca_env.runtime.runner import RunConfig, run_messages
+from ca_env.runtime.runner import DEFAULT_TIME_UNIT, RunConfig, run_messages
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
@@ -23,20 +23,32 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         crash=getattr(args, "crash", 0),
         meta=getattr(args, "meta", False),
         dead_as=getattr(args, "dead_as", "module"),
-        flood=getattr(args, "flood", "collapsed"),
+        flood=getattr(args, "flood", None) or ("hops" if _modules_as_actors(args) else "collapsed"),
     )
+
+
+def _modules_as_actors(args: argparse.Namespace) -> bool:
+    return getattr(args, "ray_actors", "runs") == "modules"
 
 
 def simulate_messages(args: argparse.Namespace) -> int:
     """Run one simulation on the message runtime and print it (one JSON object with --json)."""
     cfg = config_from_args(args)
-    if getattr(args, "backend", "asyncio") == "ray":
+    backend = getattr(args, "backend", "asyncio")
+    if _modules_as_actors(args):
+        if backend != "ray":
+            raise ValueError("--ray-actors modules needs --backend ray")
+        from ca_env.runtime.ray_actors import run_on_ray_actors
+
+        out = run_on_ray_actors(cfg, time_unit=getattr(args, "time_unit", DEFAULT_TIME_UNIT))
+    elif backend == "ray":
         from ca_env.runtime.ray_backend import run_on_ray
 
         out = run_on_ray([cfg])[0]
+        out["ray_actors"] = "runs"
     else:
         out = run_messages(cfg)
-    out["backend"] = getattr(args, "backend", "asyncio")
+    out["backend"] = backend
     if args.json:
         print(json.dumps(out))
     else:
@@ -45,6 +57,12 @@ def simulate_messages(args: argparse.Namespace) -> int:
             f"{out['rounds']} rounds, velocity {out['velocity']:.4f}, {out['moves']} moves, "
             f"{out['splits']} splits, {out['messages_per_move']:.0f} messages/move, "
             f"{out['lock_waits_per_move']:.2f} lock waits/move"
+            + (
+                f", {len(out['actors'])} module actors, {out['wall_seconds']:.1f} s, "
+                f"{out['ray_calls_per_second']:.0f} Ray calls/s"
+                if out.get("ray_actors") == "modules"
+                else ""
+            )
         )
     return 0
 
@@ -63,6 +81,19 @@ def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
         choices=["asyncio", "ray"],
         help="messages runtime: the in-process virtual-time loop, or Ray workers",
     )
+    p.add_argument(
+        "--ray-actors",
+        default="runs",
+        choices=["runs", "modules"],
+        help="--backend ray: each run one actor (virtual time, same result per seed), or every "
+        "module its own actor and the physics one more (real time and asynchrony; --flood hops)",
+    )
+    p.add_argument(
+        "--time-unit",
+        type=float,
+        default=DEFAULT_TIME_UNIT,
+        help="--ray-actors modules: seconds per unit of virtual time (sleeps, time-outs)",
+    )
     p.add_argument("--no-sync", action="store_true", help="messages runtime: turn the local synchronizer off")
     p.add_argument(
         "--loss", type=float, default=0.0, help="messages runtime: probability a hop loses a message"
@@ -77,7 +108,8 @@ def add_runtime_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--flood",
-        default="collapsed",
+        default=None,
         choices=["collapsed", "hops"],
-        help="messages runtime: the sense flood in one compiled step, or one event per hop (reference)",
+        help="messages runtime: the sense flood in one compiled step, or one event per hop "
+        "(reference); default collapsed, hops with --ray-actors modules (which needs it)",
     )

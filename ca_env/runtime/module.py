@@ -30,7 +30,9 @@ from ca_env.core.geometry import EMPTY, MODULE, OBSTACLE
 from ca_env.runtime import protocol as P
 from ca_env.runtime.physics import FACES, MOORE, STEP
 
-#: the runtime.runner.Runtime that owns this module; typed loosely so module.py need not import the runner, which imports it
+#: what a module reaches everything through (``self.rt``): the in-process runtime.runner.Runtime,
+#: or, with every module its own Ray actor, runtime.ray_actors.ModuleRuntime (same attributes);
+#: typed loosely so module.py need not import the runner, which imports it
 Runtime = Any
 
 UNKNOWN = -2  # a cell no reached module senses: it holds no reached module (empty or obstacle)

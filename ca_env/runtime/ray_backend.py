@@ -1,8 +1,8 @@
 """Runs of the message runtime on Ray, across processes or machines (``--backend ray``).
 
 Each run is one Ray actor that owns its event loop, so a seed gives the same result as
-in-process. The modules of one run are not separate Ray actors: a Ray call costs about a
-millisecond, and a 10x5 run exchanges about a million messages.
+in-process (``--ray-actors runs``, the default). For every module of a run its own Ray actor,
+in real time, see :mod:`ca_env.runtime.ray_actors` (``--ray-actors modules``).
 """
 
 from __future__ import annotations

@@ -18,6 +18,8 @@ from ca_env.runtime.meta import HOPS_PER_CELL_HOP, MODULES_PER_CELL, MetaCells
 from ca_env.runtime.module import Module, compile_rules
 from ca_env.runtime.physics import Physics
 
+DEFAULT_TIME_UNIT = 0.01  # seconds per unit of virtual time where time is real (ray_actors)
+
 STAT_KEYS = (
     "lock_waits",
     "lock_timeouts",
@@ -67,6 +69,15 @@ class RunConfig:
     extra: dict = field(default_factory=dict)
 
 
+def rule_view(rules: RuleSet) -> tuple[list, list[list[tuple[int, int]]], tuple[int, int]]:
+    """What a module knows of its rule set: the compiled tests, the cells each rule tests (its
+    own cell left out), and the window it senses, locks and synchronizes (the rule window plus
+    one cell)."""
+    tested = [sorted(o for o in r.cells if o != (0, 0)) for r in rules.rules]
+    window = (max(1, rules.radius_x) + 1, max(1, rules.radius_y) + 1)
+    return compile_rules(rules), tested, window
+
+
 class Runtime:
     """The actors, the loop, the physics, and the bookkeeping that no module sees."""
 
@@ -77,16 +88,13 @@ class Runtime:
             raise ValueError(f"dead_as must be 'module' or 'obstacle', got {cfg.dead_as!r}")
         if cfg.flood not in ("collapsed", "hops"):
             raise ValueError(f"flood must be 'collapsed' or 'hops', got {cfg.flood!r}")
-        self.compiled = compile_rules(self.rules)
-        self.tested = [sorted(o for o in r.cells if o != (0, 0)) for r in self.rules.rules]
+        self.compiled, self.tested, self.window = rule_view(self.rules)
         parts = [int(v) for v in cfg.shape.lower().split("x")]
         if len(parts) == 3 and parts[2] != 1:
             raise ValueError("the message runtime is 2D: give the shape as WxH")
         self.width, self.height = parts[0], parts[1]
         self.terrain = parse_terrain(cfg.terrain)
         self.physics = Physics.block(self.terrain, self.width, self.height, self.rules.initial_state)
-        # the window a module senses, locks and synchronizes: the rule window plus one cell
-        self.window = (max(1, self.rules.radius_x) + 1, max(1, self.rules.radius_y) + 1)
         self.loop = EventLoop(cfg.seed, cfg.delay_mean, cfg.loss, HOPS_PER_CELL_HOP if cfg.meta else 1)
         self.modules = [
             Module(self, i, p, s)
@@ -124,18 +132,20 @@ class Runtime:
             self.log.append((self.rounds_done + 1, self._step - 1, module.id, k))
 
     def turn_done(self, module: Module) -> None:
+        self.count_turn()
+        self.next_wake(module)
+
+    def count_turn(self) -> None:
+        """One more module turn; every ``len(live)`` turns a round ends (splits are counted)."""
         self.turns += 1
         if self.turns % len(self.live) == 0:
             self._end_of_round()
-        self.next_wake(module)
 
     def next_wake(self, module: Module, backoff: bool = False) -> None:
         loop = self.loop
         if self._rng is not None:  # sequential: an aborted turn ends as a no-op (no retry loop)
             if backoff:
-                self.turns += 1
-                if self.turns % len(self.live) == 0:
-                    self._end_of_round()
+                self.count_turn()
             self._wake_next_in_order()
             return
         delay = loop.rng.expovariate(1.0 / self.cfg.sleep_mean)
