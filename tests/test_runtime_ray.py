@@ -75,3 +75,12 @@ def test_cli_ray_actors_flag() -> None:
     assert config_from_args(args).flood == "collapsed"  # refused later, by run_on_ray_actors
     argv = ["simulate", "--runtime", "messages", "--shape", "3x2", "--rounds", "2", "--ray-actors", "modules"]
     assert main(argv) != 0  # --backend asyncio
+
+
+def test_a_module_reads_only_its_own_hardware() -> None:
+    from ca_env.runtime.ray_actors import Hardware
+
+    hw = Hardware(3, physics=None, calls={"modules": 0, "physics": 0}, latency={})
+    for read in (lambda: hw.sense(4), lambda: hw.pos[4], lambda: hw.set_state(4, 1)):
+        with pytest.raises(ValueError, match="module 3 reaches only its own hardware, not module 4"):
+            read()

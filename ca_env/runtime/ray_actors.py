@@ -147,7 +147,7 @@ class Hardware:
 
     def _own(self, module: int) -> None:
         if module != self.id:
-            raise ValueError(f"module {self.id} cannot read the sensors of module {module}")
+            raise ValueError(f"module {self.id} reaches only its own hardware, not module {module}'s")
 
     def reading(self) -> tuple[tuple[int, int], tuple[int, ...]]:
         if self._reading is None:
