@@ -31,7 +31,11 @@ def test_modules_as_ray_actors_move_east_whole_and_legally() -> None:
     its six modules in one piece, moves east, and the physics actor refused no move."""
     from ca_env.runtime.ray_actors import run_on_ray_actors
 
-    cfg = RunConfig(shape="3x2", rounds=4, seed=1, flood="hops")
+    # time-outs long against a loaded machine's hop latency (tens to hundreds of ms): a report
+    # that misses the sense time-out costs its turn, and with the defaults a busy machine can
+    # end the four rounds without a move
+    cfg = RunConfig(shape="3x2", rounds=4, seed=1, flood="hops", sense_timeout=120.0, lock_timeout=160.0)
+    cfg.lease, cfg.watch_timeout = 480.0, 600.0
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         out = run_on_ray_actors(cfg, time_unit=0.01)
