@@ -135,6 +135,7 @@ def main() -> None:
     ap.add_argument("--flood-runs", type=int, default=200, help="runs of each flood-check row")
     ap.add_argument("--out", help="append every run's JSON here")
     ap.add_argument("--workers", type=int, default=1, help="processes for the message-runtime runs")
+    ap.add_argument("--variants", default="sync,no-sync", help="message-runtime rows of the async part")
     ap.add_argument("--fault-runs", type=int, default=300, help="runs of each fault and meta-module row")
     ap.add_argument("--summarize", metavar="JSONL", help="only print the table of an --out file")
     args = ap.parse_args()
@@ -157,10 +158,10 @@ def main() -> None:
                     rows.append(core_row(rules, shape, rounds, args.runs, sched))
                 base = RunConfig(rules=rules, shape=shape, rounds=rounds)
                 rows.append(row("messages sync", base))
-                if shape == "10x5":
+                if shape == "10x5" and "no-sync" in args.variants.split(","):
                     nosync = RunConfig(rules=rules, shape=shape, rounds=rounds, sync=False)
                     rows.append(row("messages no-sync", nosync))
-            print_rows(rows[-4:])
+                print_rows(rows[-4:])
     if "faults" in parts:
         faults = [
             (f"crash 1, dead as {d}", RunConfig(rules=r, shape="10x5", rounds=40, crash=1, dead_as=d))

@@ -140,3 +140,13 @@ def test_a_crashed_module_is_found_through_its_docked_neighbours_and_suspected()
     assert obstacle["completed"] and obstacle["suspicions"] > 0
     with pytest.raises(ValueError, match="dead_as"):
         Runtime(RunConfig(dead_as="ghost"))
+
+
+def test_lost_messages_do_not_split_the_robot() -> None:
+    """Seeds on which 5% message loss split the 10x5 robot while a lock time-out could mark a
+    live module as dead (left out of the lock set, so it moved inside another module's turn):
+    a module that reports is now alive, and the synchronizer's laggards are still locked."""
+    for seed in (1, 153, 288):
+        out = run_messages(RunConfig(shape="10x5", rounds=40, seed=seed, loss=0.05))
+        assert out["completed"] and out["lost_messages"] > 0
+        assert out["splits"] == 0, seed

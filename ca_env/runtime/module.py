@@ -96,7 +96,10 @@ class Module:
         "crashed",
         "suspects",
         "strikes",
+        "watch_strikes",
+        "laggards",
         "places",
+        "lease_from",
         "receive",
     )
 
@@ -122,8 +125,11 @@ class Module:
         self.acks: set[int] = set()
         self.crashed = False
         self.suspects: dict[int, tuple[float, tuple[int, int]]] = {}  # id -> (until, last place)
-        self.strikes: dict[int, int] = {}
+        self.strikes: dict[int, int] = {}  # lock time-outs in a row, per module
+        self.watch_strikes: dict[int, int] = {}  # WATCHes unanswered in a row, per module
+        self.laggards: dict[int, float] = {}  # id -> until when the synchronizer does not wait for it
         self.places: dict[int, tuple[int, int]] = {}  # where the modules to lock were seen
+        self.lease_from = 0.0  # when this turn's first lock was asked for
         handlers = (
             self._on_sense,
             self._on_report,
@@ -279,6 +285,10 @@ class Module:
             return
         rt = self.rt
         now = rt.loop.now
+        for j in self.reports:  # a module that answered is alive, whatever its lock time-outs said
+            if j in self.suspects:
+                del self.suspects[j]
+            self.strikes.pop(j, None)
         # -- 2. synchronize: wait for any neighbour that is a turn behind
         if rt.cfg.sync:
             sx, sy = rt.window
@@ -289,6 +299,7 @@ class Module:
                 and abs(xy[0] - self.pos[0]) <= sx
                 and abs(xy[1] - self.pos[1]) <= sy
                 and not self._suspected(j, now)
+                and self.laggards.get(j, 0.0) <= now
             ]
             if lag:
                 self.phase = WAITING
@@ -364,7 +375,7 @@ class Module:
     def _on_tick(self, msg: tuple) -> None:
         _, src, q, _turns = msg
         if self.phase == WAITING and q == self.q:
-            self.strikes.pop(src, None)
+            self.watch_strikes.pop(src, None)
             self.pending_watch.discard(src)
             if not self.pending_watch:
                 self._start_sense()
@@ -372,11 +383,14 @@ class Module:
     def _watch_timeout(self, q: int) -> None:
         if self.phase == WAITING and q == self.q:
             self.rt.stats["watch_timeouts"] += 1
+            now = self.rt.loop.now
             for j in self.pending_watch:
-                self.strikes[j] = self.strikes.get(j, 0) + 1
-                if self.strikes[j] >= self.rt.cfg.strikes:
-                    self._suspect(j, self.reports[j][0])
-                    self.strikes.pop(j)
+                self.watch_strikes[j] = self.watch_strikes.get(j, 0) + 1
+                if self.watch_strikes[j] >= self.rt.cfg.strikes:
+                    # not waited for a while; still locked: a laggard may well be alive
+                    self.laggards[j] = now + self.rt.cfg.suspect_time
+                    self.watch_strikes.pop(j)
+                    self.rt.stats["laggards"] += 1
             self._start_sense()
 
     # -- 4. locks (owner side) -------------------------------------------------------------
@@ -417,6 +431,8 @@ class Module:
             self._all_locked()
             return
         j = self.lockset[self.idx]
+        if self.idx == 0:  # no lease of this turn can have started before its first request
+            self.lease_from = self.rt.loop.now
         hops = self.reports[j][4] if j in self.reports else self._hops(self.places[j])
         self._send(j, (P.LOCK_REQ, self.id, self.req, hops), hops)
         self.rt.loop.call_later(self.rt.cfg.lock_timeout, self._lock_timeout, self.req, self.idx)
@@ -473,6 +489,13 @@ class Module:
         if rule is None or (rule.move == 0 and rule.set_state < 0):
             self._release_all()
             self._finish()
+            return
+        if rt.loop.now - self.lease_from + rt.cfg.lock_timeout >= rt.cfg.lease:
+            # a lease could run out before the act's own time-out: its owner would grant it to
+            # someone else while this module moves, so give the turn up instead
+            rt.stats["lease_aborts"] += 1
+            self._release_all()
+            self._finish(aborted=True)
             return
         self.rule = k
         self.phase = ACTING
