@@ -18,6 +18,20 @@ the result is a rule file by construction. The initial population holds the 3x3 
 5-rule set (its cells at dx=+2 dropped), shielded, and random tables. Example::
 
     .venv/bin/python train/evolve.py --generations 200 --seed 0 --out runs/evolve/evolved.rules
+
+``--states 2`` searches two-state controllers instead (one state bit, as the 22-rule set has): a
+:class:`ca_env.policies.table.StateTable`, sparse over the 2 * 4**8 neighbourhoods of a module
+(its own state, and each of the 8 cells empty, obstacle or a module in state 0 or 1), each
+entry a move and a new state; neighbourhoods without an entry stay. The shield holds as before:
+a state changes nothing physical, so a move is allowed where the stateless window (modules of
+either state as modules) passes the local-connectivity test. A seed rule set (``--init``, the
+crops; a stateless one acts alike in both states) is tabulated on every neighbourhood and
+shielded, only its acting entries stored; mutations re-draw the move and the new state of
+entries, mostly at neighbourhoods the robots were seen in (``--looks``), and each candidate is written with ``when`` / ``move`` / ``set`` rules and checked by the loader.
+Needs ``--tasks`` (the board's cell score is the fitness). Example::
+
+    .venv/bin/python train/evolve.py --states 2 --tasks flat-10x5,bumps-h2 --init rules/twentytwo.rules \\
+        --init-eight --generations 50 --seed 1 --out runs/evolve/twostate.rules
 """
 
 from __future__ import annotations
@@ -162,6 +176,10 @@ class Config:
     then do not apply)"""
     task_seeds: str = "100,101"
     """seeds of the --tasks evaluations (the board plays seeds 0-9: these are others)"""
+    states: int = 1
+    """module states of the controller: 1 (a 3**8 lookup table) or 2 (one state bit: a sparse
+    table over the 2 * 4**8 neighbourhoods with module states, written with when/move/set rules;
+    needs --tasks)"""
     seed: int = 0
     """seed of the search and of the evaluation worlds"""
     out: str = "runs/evolve/evolved.rules"
@@ -198,26 +216,33 @@ def crop_table(text: str, allowed: list[np.ndarray]) -> np.ndarray:
     return moves
 
 
-def rules_of(moves: np.ndarray, name: str, comment: str = ""):
-    """(rule text, parsed RuleSet) of a table; None when it never moves."""
+def rules_of(genome, name: str, comment: str = ""):
+    """(rule text, parsed RuleSet) of a table (stateless moves, or a StateTable); None when it
+    never moves (nor changes state)."""
     from ca_env.policies.table import LookupTablePolicy
     from ca_env.rulelang import parse_rules
 
     try:
-        text = LookupTablePolicy(moves, name=name).to_rules(comment=comment)
+        if isinstance(genome, np.ndarray):
+            text = LookupTablePolicy(genome, name=name).to_rules(comment=comment)
+        else:
+            text = genome.to_rules(name=name, comment=comment)
     except ValueError:
         return None
     return text, parse_rules(text, f"<{name}>")
 
 
-def window_codes(world) -> np.ndarray:
-    """Table indices (neighbourhood_space order) of every module's 3x3 window now."""
+def window_codes(world, num_states: int = 1) -> np.ndarray:
+    """Table indices of every module's 3x3 window now: neighbourhood_space order (states
+    ignored) with one state, ca_env.core.local.neighbourhood_codes order with more."""
     from ca_env.core.geometry import MODULE
-    from ca_env.core.local import NEIGHBOURS, neighbourhoods
+    from ca_env.core.local import NEIGHBOURS, neighbourhood_codes, neighbourhoods
 
     b_idx = np.repeat(np.arange(world.batch), world.modules)
     i_idx = np.tile(np.arange(world.modules), world.batch)
     cats = neighbourhoods(world, b_idx, i_idx, 1)
+    if num_states > 1:
+        return neighbourhood_codes(cats, num_states)
     code = np.zeros(len(cats), dtype=np.int64)
     for row, col in NEIGHBOURS:
         code = code * 3 + np.minimum(cats[:, row, col], MODULE)
@@ -226,7 +251,7 @@ def window_codes(world) -> np.ndarray:
 
 def velocities(
     rules, shape: str, rounds: int, worlds: int, seed: int, looks: int = 0, steady: bool = False,
-    terrain: str = "flat",
+    terrain: str = "flat", num_states: int = 1,
 ) -> tuple[np.ndarray, int, np.ndarray]:  # fmt: skip
     """Per-world velocity of a rule set (on flat ground unless ``terrain``), the number of worlds
     that split, and the table entries seen at ``looks`` evenly spaced rounds."""
@@ -239,7 +264,7 @@ def velocities(
     for k in range(chunks):
         sim.run(rounds * (k + 1) // chunks - sim.rounds)
         if looks:
-            seen.append(window_codes(sim.world))
+            seen.append(window_codes(sim.world, num_states))
         if half is None and sim.rounds >= rounds // 2:
             half = (sim.rounds, sim.world.centroid_x().copy())
     summ = sim.summaries()
@@ -271,14 +296,15 @@ class BoardFitness:
         self.module_updates = 0
         self.sim_seconds = 0.0
 
-    def __call__(self, moves: np.ndarray) -> tuple[float, float, dict[str, float], np.ndarray]:
-        """(min cell score, mean cell score, mean score per task, table entries visited)."""
+    def __call__(self, genome) -> tuple[float, float, dict[str, float], np.ndarray]:
+        """(min cell score, mean cell score, mean score per task, table entries visited) of a
+        stateless table (moves) or a two-state :class:`~ca_env.policies.table.StateTable`."""
         from ca_env.bench.protocol import evaluate_seeds
         from ca_env.bench.scoring import score_metrics
         from ca_env.policies.rulesets import RulePolicy
 
         self.evaluations += 1
-        built = rules_of(moves, "candidate")
+        built = rules_of(genome, "candidate")
         if built is None:
             return -1000.0, -1000.0, {}, np.zeros(0, dtype=np.int64)
         rules = built[1]
@@ -292,7 +318,8 @@ class BoardFitness:
             per_task[task.name] = float(np.mean(scores))
             self.module_updates += evs[0].metrics.modules * task.rounds * len(self.seeds)
             looked = velocities(rules, task.shape, max(1, task.rounds // 4), 1, self.seeds[0],
-                                self.cfg.looks, terrain=task.resolved_terrain())  # fmt: skip
+                                self.cfg.looks, terrain=task.resolved_terrain(),
+                                num_states=self.cfg.states)  # fmt: skip
             visited.append(looked[2])
         self.sim_seconds += time.perf_counter() - start
         return float(min(cells)), float(np.mean(cells)), per_task, np.unique(np.concatenate(visited))
@@ -338,6 +365,90 @@ class Fitness:
         return float(worst), float(np.mean(list(ratios.values()))), ratios, np.unique(np.concatenate(visited))
 
 
+class TwoState:
+    """The two-state genome (``--states 2``): allowed actions, seeds, mutation.
+
+    A genome is a :class:`ca_env.policies.table.StateTable` over neighbourhood codes; an entry
+    (move, new state) may only move where the move is legal and, with the shield, passes the
+    local-connectivity test of the window read without states (modules of either state are
+    modules: states change nothing physical, so the shield's argument holds unchanged).
+    """
+
+    STATES = 2
+
+    def __init__(self, cfg: Config, tasks: list, rng: np.random.Generator) -> None:
+        from ca_env.core.local import neighbourhood_space, safe_move_masks
+        from ca_env.policies.table import legal_masks_of
+
+        space = neighbourhood_space(self.STATES)
+        masks = legal_masks_of(space)
+        if cfg.shield:
+            masks = masks & safe_move_masks(space)
+        self.masks = masks | 1  # (2 * 4**8,) 9-bit masks, stay always allowed
+        self.size = len(space)
+        self.block = len(space) // self.STATES  # codes per own state
+        self.cfg, self.tasks, self.rng = cfg, tasks, rng
+
+    def shielded(self, table):
+        """``table`` with every move outside the allowed masks replaced by stay (its state kept)."""
+        from ca_env.policies.table import StateTable
+
+        entries = {}
+        for code, (move, new) in table.entries.items():
+            if not (int(self.masks[code]) >> move) & 1:
+                move = 0
+            if move or new != code // self.block:
+                entries[code] = (move, new)
+        return StateTable(entries, table.states, table.letters, table.initial, table.name)
+
+    def seed(self, rules):
+        """A rule set (3x3, stateless or two-state) tabulated on every neighbourhood, shielded;
+        only its acting entries are stored. (Keeping only the neighbourhoods met at round ends
+        breaks a seed: under round-robin each module decides on the world as the modules before
+        it in the round left it, which no snapshot between rounds shows.)"""
+        from ca_env.policies.table import StateTable
+
+        return self.shielded(StateTable.from_rules(rules, name=rules.name))
+
+    def draw(self, code: int) -> tuple[int, int]:
+        """A random allowed action (move, new state) at ``code``."""
+        mask = int(self.masks[code])
+        moves = [d for d in range(9) if (mask >> d) & 1]
+        return int(self.rng.choice(moves)), int(self.rng.integers(self.STATES))
+
+    def random(self, codes: np.ndarray):
+        """A table that acts at random at half of ``codes``."""
+        from ca_env.policies.table import StateTable
+
+        entries = {int(k): self.draw(int(k)) for k in codes if self.rng.random() < 0.5}
+        return StateTable({k: v for k, v in entries.items() if v[0] or v[1] != k // self.block})
+
+    def mutate(self, table, visited: np.ndarray):
+        """Re-draw the action of a few entries: visited neighbourhoods (``--visited-share``), else
+        the table's own entries; each draw differs from the entry's current action."""
+        from ca_env.policies.table import StateTable
+
+        entries = dict(table.entries)
+        own_codes = np.array(sorted(entries), dtype=np.int64)
+        for _ in range(max(1, self.rng.poisson(self.cfg.mutations))):
+            use_visited = len(visited) and (self.rng.random() < self.cfg.visited_share or not len(own_codes))
+            pool = visited if use_visited else own_codes
+            if not len(pool):
+                pool = np.arange(self.size)
+            k = int(self.rng.choice(pool))
+            own = k // self.block
+            current = entries.get(k, (0, own))
+            for _ in range(8):
+                action = self.draw(k)
+                if action != current:
+                    break
+            if action[0] == 0 and action[1] == own:
+                entries.pop(k, None)
+            else:
+                entries[k] = action
+        return StateTable(entries, table.states, table.letters, table.initial, table.name)
+
+
 def main(cfg: Config) -> dict:
     rng = np.random.default_rng(cfg.seed)
     allowed = allowed_moves(cfg.shield)
@@ -345,7 +456,8 @@ def main(cfg: Config) -> dict:
     choice_idx = np.flatnonzero(choice)
     fitness: Fitness | BoardFitness = BoardFitness(cfg) if cfg.tasks else Fitness(cfg)
     what = "reference velocity per task" if cfg.tasks else "5-rule velocity per shape"
-    print(f"{what}: {fitness.ref}; {len(choice_idx)} table entries with a choice", flush=True)
+    space = f"{len(choice_idx)} table entries with a choice" if cfg.states == 1 else "two-state tables"
+    print(f"{what}: {fitness.ref}; {space}", flush=True)
 
     def random_table() -> np.ndarray:
         moves = np.zeros(3**8, dtype=np.int64)
@@ -371,6 +483,14 @@ def main(cfg: Config) -> dict:
         moves[[m not in a for m, a in zip(moves, allowed, strict=True)]] = 0
         return moves
 
+    two: TwoState | None = None
+    if cfg.states not in (1, 2):
+        raise ValueError(f"--states must be 1 or 2, got {cfg.states}")
+    if cfg.states == 2:
+        if not isinstance(fitness, BoardFitness):
+            raise ValueError("--states 2 needs --tasks (the board's cell score is its fitness)")
+        two = TwoState(cfg, fitness.tasks, rng)
+
     def key(item) -> tuple[float, ...]:
         worst, mean, ratios = item[0][0], item[0][1], item[0][2]
         if cfg.tasks:
@@ -381,11 +501,24 @@ def main(cfg: Config) -> dict:
         return capped, worst, mean
 
     start = time.perf_counter()
-    pop = [five_crop_table(allowed)] + [tabulated(p) for p in cfg.init.split(",") if p.strip()]
-    if cfg.init_eight:
-        pop.append(crop_table(EIGHT_3X3, allowed))
-    pop += [random_table() for _ in range(cfg.init_random)]
+    if two is None:
+        pop: list = [five_crop_table(allowed)] + [tabulated(p) for p in cfg.init.split(",") if p.strip()]
+        if cfg.init_eight:
+            pop.append(crop_table(EIGHT_3X3, allowed))
+        pop += [random_table() for _ in range(cfg.init_random)]
+    else:
+        from ca_env.rulelang import load_rules, parse_rules
+
+        seeds = [parse_rules(FIVE_3X3, "<five-3x3>")] + [load_rules(p) for p in cfg.init.split(",") if p.strip()]
+        if cfg.init_eight:
+            seeds.append(parse_rules(EIGHT_3X3, "<eight-3x3>"))
+        pop = [two.seed(r) for r in seeds]
+        met = np.array(sorted(set().union(*(t.entries for t in pop))), dtype=np.int64)
+        pop += [two.random(met) for _ in range(cfg.init_random)]
+        print(f"seeds tabulated on the neighbourhoods they meet: "
+              f"{ {r.name: len(t.entries) for r, t in zip(seeds, pop, strict=False)} } entries", flush=True)  # fmt: skip
     scored = [(fitness(m), m) for m in pop]
+    initial = [{"best_min": f[0], "best_mean": f[1], "per_task": f[2]} for f, _ in scored]
     curve = []
     gen = 0
     best_seen: tuple[float, ...] = (-1.0,)
@@ -395,7 +528,7 @@ def main(cfg: Config) -> dict:
         scored.sort(key=key, reverse=True)
         parents = scored[: cfg.mu]
         picks = [parents[rng.integers(len(parents))] for _ in range(cfg.lam)]
-        kids = [mutate(p[1], p[0][3]) for p in picks]
+        kids = [mutate(p[1], p[0][3]) if two is None else two.mutate(p[1], p[0][3]) for p in picks]
         scored = parents + [(fitness(m), m) for m in kids]
         best = max(scored, key=key)
         if key(best) > best_seen:  # keep the best so far on disk (a long search may be cut short)
@@ -421,8 +554,9 @@ def main(cfg: Config) -> dict:
         what = f"fitness: mean board cell score on {cfg.tasks} (seeds {cfg.task_seeds}) = {best_mean:.1f}"
     else:
         what = f"fitness: min over {cfg.shapes} of velocity / 5-rule velocity = {best_min:.3f}"
+    kind = "a 3x3 lookup table" if two is None else "a two-state 3x3 table (one state bit)"
     comment = (
-        f"{out.name}: a 3x3 lookup table found by train/evolve.py ((mu+lambda) search, compiled kernel)\n"
+        f"{out.name}: {kind} found by train/evolve.py ((mu+lambda) search, compiled kernel)\n"
         f"{what}\ncommand: {' '.join(sys.argv)}"
     )
     built = rules_of(moves, out.stem, comment)
@@ -441,6 +575,11 @@ def main(cfg: Config) -> dict:
         "command": " ".join(sys.argv),
         "curve": curve,
     }
+    if two is not None:
+        report["table_entries"] = len(moves.entries)
+        report["initial_population"] = [
+            dict(seed=name, **row) for name, row in zip([r.name for r in seeds] + ["random"] * cfg.init_random, initial, strict=True)
+        ]
     if built is not None:
         out.write_text(built[0], encoding="utf-8")
         report["rules"] = str(out)

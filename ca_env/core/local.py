@@ -14,7 +14,7 @@ import numba as nb
 import numpy as np
 
 from ca_env.core import kernels as K
-from ca_env.core.geometry import DIRECTIONS, MODULE, NUM_ACTIONS
+from ca_env.core.geometry import DIRECTIONS, MAX_STATES, MODULE, NUM_ACTIONS
 from ca_env.core.world import WorldBatch
 
 #: SHIELDS[k]: the values of the env's and the checkpoints' ``shield`` setting
@@ -53,15 +53,34 @@ def neighbourhoods(world: WorldBatch, b_idx: np.ndarray, i_idx: np.ndarray, radi
 
 
 def neighbourhood_space(num_states: int = 1) -> np.ndarray:
-    """Every 3x3 neighbourhood, (K, 3, 3) uint8 categories; row index grows north."""
-    if num_states != 1:
-        raise NotImplementedError("tabulating policies with module states is not supported yet")
+    """Every 3x3 neighbourhood, (K, 3, 3) uint8 categories; row index grows north.
+
+    With one state, K = 3**8 (the centre a module); with S states, each of the 8 outer cells is
+    empty, obstacle or a module in one of S states and the centre a module in one of S states:
+    K = S * (2 + S)**8, ordered by the centre's state first, then the outer cells in
+    :data:`NEIGHBOURS` order, the first most significant (:func:`neighbourhood_codes`).
+    """
+    if not 1 <= num_states <= MAX_STATES:
+        raise ValueError(f"num_states must be 1..{MAX_STATES}, got {num_states}")
     cats = MODULE + num_states
-    combos = np.array(list(itertools.product(range(cats), repeat=8)), dtype=np.uint8)  # (3**8, 8)
-    out = np.full((len(combos), 3, 3), MODULE, dtype=np.uint8)
-    for k, (r, c) in enumerate(NEIGHBOURS):
-        out[:, r, c] = combos[:, k]
-    return out
+    combos = np.array(list(itertools.product(range(cats), repeat=8)), dtype=np.uint8)  # (cats**8, 8)
+    out = np.empty((num_states, len(combos), 3, 3), dtype=np.uint8)
+    for s in range(num_states):
+        out[s, :, 1, 1] = MODULE + s
+        for k, (r, c) in enumerate(NEIGHBOURS):
+            out[s, :, r, c] = combos[:, k]
+    return out.reshape(-1, 3, 3)
+
+
+def neighbourhood_codes(windows: np.ndarray, num_states: int = 1) -> np.ndarray:
+    """Index in :func:`neighbourhood_space` of each (M, k, k) neighbourhood's central 3x3 window."""
+    cats = np.asarray(windows)
+    r = (cats.shape[1] - 1) // 2
+    base = MODULE + num_states
+    code = np.maximum(cats[:, r, r].astype(np.int64) - MODULE, 0)
+    for row, col in NEIGHBOURS:
+        code = code * base + cats[:, r - 1 + row, r - 1 + col]
+    return code
 
 
 @functools.lru_cache(maxsize=1)

@@ -10,6 +10,7 @@ with the loader and run in the compiled kernel.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numba as nb
@@ -17,7 +18,7 @@ import numpy as np
 
 from ca_env.core import kernels as K
 from ca_env.core.geometry import DIRECTION_NAMES, EMPTY, MODULE, OBSTACLE
-from ca_env.core.local import NEIGHBOURS, neighbourhood_space
+from ca_env.core.local import NEIGHBOURS, neighbourhood_codes, neighbourhood_space
 from ca_env.policies.base import Decision, Policy
 
 #: rule-language symbol for each set of categories a merged cell may take (stateless sets)
@@ -121,7 +122,9 @@ class LookupTablePolicy(Policy):
         return path
 
 
-def _merge(patterns: list[tuple[frozenset[int], ...]]) -> list[tuple[frozenset[int], ...]]:
+def _merge(
+    patterns: list[tuple[frozenset[int], ...]], symbols: dict[frozenset[int], str] = _SYMBOLS
+) -> list[tuple[frozenset[int], ...]]:
     """Merge patterns that differ in one cell while the union there has a symbol, to a fixpoint.
 
     Merging only ever joins patterns with the same move that agree everywhere else, so the
@@ -138,10 +141,166 @@ def _merge(patterns: list[tuple[frozenset[int], ...]]) -> list[tuple[frozenset[i
             merged: set[tuple[frozenset[int], ...]] = set()
             for rest, members in groups.items():
                 union = frozenset().union(*(m[cell] for m in members))
-                if len(members) > 1 and union in _SYMBOLS:
+                if len(members) > 1 and union in symbols:
                     merged.add(rest[:cell] + (union,) + rest[cell:])
                     changed = True
                 else:
                     merged.update(members)
             current = merged
     return sorted(current, key=lambda p: [sorted(s) for s in p])
+
+
+def state_symbols(letters: tuple[str, ...]) -> dict[frozenset[int], str]:
+    """Rule-language symbol for each set of categories a merged cell may take, with module states
+    written by ``letters`` (the loader's symbols: ``.``, ``O``, ``#``, ``n``, ``X``, ``?``, each
+    state's letter and its lower case, the complement)."""
+    n = len(letters)
+    modules = frozenset(range(MODULE, MODULE + n))
+    every = frozenset({EMPTY, OBSTACLE}) | modules
+    out = {
+        frozenset({EMPTY}): ".",
+        frozenset({OBSTACLE}): "O",
+        modules: "#",
+        frozenset({EMPTY, OBSTACLE}): "n",
+        modules | {OBSTACLE}: "X",
+        every: "?",
+    }
+    if n > 1:
+        for s, letter in enumerate(letters):
+            out[frozenset({MODULE + s})] = letter
+            out[every - {MODULE + s}] = letter.lower()
+    return out
+
+
+class StateTable:
+    """A 3x3 controller with module states as a sparse table: (own state, 8 cells) -> (move, state).
+
+    A key is a :func:`ca_env.core.local.neighbourhood_codes` index (the centre's state, then the
+    8 cells as empty, obstacle or a module in state s); its value is (move, new state). Keys not in
+    the table stay (and keep their state), so only the neighbourhoods a controller has met need an
+    entry: with one state bit the space holds 2 * 4**8 = 131,072 of them. ``to_rules`` writes the
+    table as an exclusive rule file (``when``, ``move``, ``set``), which the loader checks.
+    """
+
+    def __init__(
+        self,
+        entries: dict[int, tuple[int, int]],
+        states: tuple[str, ...] = ("inactive", "active"),
+        letters: tuple[str, ...] = ("I", "A"),
+        initial: int = 0,
+        name: str = "state-table",
+    ) -> None:
+        if len(states) != len(letters) or not 2 <= len(states):
+            raise ValueError("a state table needs two or more states, each with a letter")
+        size = len(states) * (MODULE + len(states)) ** 8
+        for code, (move, new) in entries.items():
+            if not 0 <= code < size or not 0 <= move < len(DIRECTION_NAMES) or not 0 <= new < len(states):
+                raise ValueError(f"bad table entry {code}: ({move}, {new})")
+        self.entries = dict(entries)
+        self.states, self.letters, self.initial, self.name = tuple(states), tuple(letters), initial, name
+
+    @property
+    def num_states(self) -> int:
+        return len(self.states)
+
+    @classmethod
+    def from_rules(cls, rules, codes: np.ndarray | None = None, name: str | None = None) -> StateTable:
+        """Tabulate a 3x3 rule set (a :class:`ca_env.rulelang.RuleSet` with states) at ``codes``
+        (every neighbourhood when None); a stateless set is read as a two-state one whose rules
+        fire in both states."""
+        from ca_env.policies.rulesets import RulePolicy
+
+        if max(rules.radius_x, rules.radius_y) > 1:
+            raise ValueError(f"rule set {rules.name} reads beyond 3x3; only 3x3 sets tabulate")
+        n_states = max(2, rules.num_states)
+        states = rules.states if rules.num_states > 1 else ("inactive", "active")
+        letters = rules.state_symbols if rules.num_states > 1 else ("I", "A")
+        windows = neighbourhood_space(n_states)
+        if codes is not None:
+            windows = windows[np.asarray(codes, dtype=np.int64)]
+        own = windows[:, 1, 1].astype(np.int64) - MODULE
+        seen = windows if rules.num_states > 1 else np.minimum(windows, MODULE)
+        decision = RulePolicy(rules).act(seen, legal_masks_of(windows), np.random.default_rng(0))
+        new = np.where(decision.new_states >= 0, decision.new_states, own)
+        keys = neighbourhood_codes(windows, n_states)
+        act = (decision.moves != 0) | (new != own)
+        entries = {int(k): (int(m), int(s)) for k, m, s in zip(keys[act], decision.moves[act], new[act], strict=True)}
+        initial = rules.initial_state if rules.num_states > 1 else 0
+        return cls(entries, states, letters, initial, name or f"{rules.name}-table")
+
+    def lookup(self, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(moves, new states) at ``codes``: stay and keep the state where there is no entry."""
+        codes = np.asarray(codes, dtype=np.int64)
+        own = codes // (MODULE + self.num_states) ** 8
+        moves = np.array([self.entries.get(int(c), (0, 0))[0] for c in codes], dtype=np.int64)
+        new = np.array([self.entries.get(int(c), (0, int(o)))[1] for c, o in zip(codes, own)], dtype=np.int64)
+        return moves, new
+
+    def to_rules(self, name: str | None = None, comment: str = "") -> str:
+        """The table as an exclusive rule file: one rule per merged group of neighbourhoods with the
+        same own state, move and new state. Illegal moves (never executed) become stay; entries
+        that neither move nor change state become no rule; a table left with no rule is refused."""
+        n = self.num_states
+        size = (MODULE + n) ** 8
+        codes = np.array(sorted(self.entries), dtype=np.int64)
+        lines = [f"# {line}" for line in (comment or f"{self.name}: a tabulated 3x3 policy with states").splitlines()]
+        lines += [
+            f"name: {name or self.name}",
+            "states: " + " ".join(f"{s}={c}" for s, c in zip(self.states, self.letters, strict=True)),
+            f"initial: {self.states[self.initial]}",
+            "exclusive: yes",
+            "",
+        ]
+        groups: dict[tuple[int, int, int], list[int]] = {}
+        if len(codes):
+            windows = _windows_of(codes, n)
+            legal = legal_masks_of(windows)
+            for code, mask in zip(codes.tolist(), legal.tolist(), strict=True):
+                move, new = self.entries[code]
+                own = code // size
+                move = move if (mask >> move) & 1 else 0
+                if move != 0 or new != own:
+                    groups.setdefault((own, move, new), []).append(code)
+        symbols = state_symbols(self.letters)
+        serial = 0
+        for (own, move, new), members in sorted(groups.items()):
+            for pattern in _merged_group(tuple(members), n, self.letters):
+                serial += 1
+                actions = [f"when {self.states[own]}"]
+                if move:
+                    actions.append(f"move {DIRECTION_NAMES[move]}")
+                if new != own:
+                    actions.append(f"set {self.states[new]}")
+                cells = dict(zip(NEIGHBOURS, pattern, strict=True))
+                lines.append(f"rule T{serial}: {', '.join(actions)}")
+                for row in (2, 1, 0):  # north first
+                    row_symbols = ["@" if (row, col) == (1, 1) else symbols[cells[row, col]] for col in range(3)]
+                    lines.append("    " + " ".join(row_symbols))
+                lines.append("")
+        if serial == 0:
+            raise ValueError(f"state table {self.name} never moves or changes state: there is no rule to export")
+        return "\n".join(lines)
+
+
+@functools.lru_cache(maxsize=512)
+def _merged_group(codes: tuple[int, ...], num_states: int, letters: tuple[str, ...]) -> list[tuple[frozenset[int], ...]]:
+    """The merged patterns of one group of table entries (same own state, move and new state).
+
+    Cached: a search changes a few entries a candidate, so most groups recur unchanged and only
+    the changed ones are merged again (a 20,000-entry table merges in about a second).
+    """
+    windows = _windows_of(np.array(codes, dtype=np.int64), num_states)
+    patterns = [tuple(frozenset({int(w[r, c])}) for r, c in NEIGHBOURS) for w in windows]
+    return _merge(patterns, state_symbols(letters))
+
+
+def _windows_of(codes: np.ndarray, num_states: int) -> np.ndarray:
+    """The (M, 3, 3) neighbourhoods of ``codes`` (the inverse of neighbourhood_codes)."""
+    base = MODULE + num_states
+    out = np.empty((len(codes), 3, 3), dtype=np.uint8)
+    rest = np.asarray(codes, dtype=np.int64).copy()
+    for r, c in reversed(NEIGHBOURS):
+        out[:, r, c] = rest % base
+        rest //= base
+    out[:, 1, 1] = MODULE + rest
+    return out
