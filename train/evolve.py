@@ -416,11 +416,13 @@ class TwoState:
         moves = [d for d in range(9) if (mask >> d) & 1]
         return int(self.rng.choice(moves)), int(self.rng.integers(self.STATES))
 
-    def random(self, codes: np.ndarray):
-        """A table that acts at random at half of ``codes``."""
+    def random(self, codes: np.ndarray, size: int = 256):
+        """A table that acts at random at ``size`` of ``codes`` (a random table merges into about
+        one rule an entry, and a rule file of thousands of rules is slow to check and to run)."""
         from ca_env.policies.table import StateTable
 
-        entries = {int(k): self.draw(int(k)) for k in codes if self.rng.random() < 0.5}
+        picked = self.rng.choice(codes, size=min(size, len(codes)), replace=False) if len(codes) else codes
+        entries = {int(k): self.draw(int(k)) for k in picked}
         return StateTable({k: v for k, v in entries.items() if v[0] or v[1] != k // self.block})
 
     def mutate(self, table, visited: np.ndarray):
@@ -515,7 +517,7 @@ def main(cfg: Config) -> dict:
         pop = [two.seed(r) for r in seeds]
         met = np.array(sorted(set().union(*(t.entries for t in pop))), dtype=np.int64)
         pop += [two.random(met) for _ in range(cfg.init_random)]
-        print(f"seeds tabulated on the neighbourhoods they meet: "
+        print(f"seed tables (acting entries): "
               f"{ {r.name: len(t.entries) for r, t in zip(seeds, pop, strict=False)} } entries", flush=True)  # fmt: skip
     scored = [(fitness(m), m) for m in pop]
     initial = [{"best_min": f[0], "best_mean": f[1], "per_task": f[2]} for f, _ in scored]
