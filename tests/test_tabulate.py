@@ -77,7 +77,8 @@ def test_twentytwo_tabulates_and_its_rule_file_plays_the_same_everywhere():
     np.testing.assert_array_equal(want.moves, got.moves)
     own = windows[:, 1, 1].astype(np.int64) - 2
     np.testing.assert_array_equal(
-        np.where(want.new_states >= 0, want.new_states, own), np.where(got.new_states >= 0, got.new_states, own)
+        np.where(want.new_states >= 0, want.new_states, own),
+        np.where(got.new_states >= 0, got.new_states, own),
     )
     assert StateTable.from_rules(exported).entries == table.entries
 

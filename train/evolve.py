@@ -511,7 +511,9 @@ def main(cfg: Config) -> dict:
     else:
         from ca_env.rulelang import load_rules, parse_rules
 
-        seeds = [parse_rules(FIVE_3X3, "<five-3x3>")] + [load_rules(p) for p in cfg.init.split(",") if p.strip()]
+        seeds = [parse_rules(FIVE_3X3, "<five-3x3>")] + [
+            load_rules(p) for p in cfg.init.split(",") if p.strip()
+        ]
         if cfg.init_eight:
             seeds.append(parse_rules(EIGHT_3X3, "<eight-3x3>"))
         pop = [two.seed(r) for r in seeds]
@@ -580,7 +582,8 @@ def main(cfg: Config) -> dict:
     if two is not None:
         report["table_entries"] = len(moves.entries)
         report["initial_population"] = [
-            dict(seed=name, **row) for name, row in zip([r.name for r in seeds] + ["random"] * cfg.init_random, initial, strict=True)
+            dict(seed=name, **row)
+            for name, row in zip([r.name for r in seeds] + ["random"] * cfg.init_random, initial, strict=True)
         ]
     if built is not None:
         out.write_text(built[0], encoding="utf-8")

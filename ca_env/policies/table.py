@@ -224,7 +224,9 @@ class StateTable:
         new = np.where(decision.new_states >= 0, decision.new_states, own)
         keys = neighbourhood_codes(windows, n_states)
         act = (decision.moves != 0) | (new != own)
-        entries = {int(k): (int(m), int(s)) for k, m, s in zip(keys[act], decision.moves[act], new[act], strict=True)}
+        entries = {
+            int(k): (int(m), int(s)) for k, m, s in zip(keys[act], decision.moves[act], new[act], strict=True)
+        }
         initial = rules.initial_state if rules.num_states > 1 else 0
         return cls(entries, states, letters, initial, name or f"{rules.name}-table")
 
@@ -232,9 +234,9 @@ class StateTable:
         """(moves, new states) at ``codes``: stay and keep the state where there is no entry."""
         codes = np.asarray(codes, dtype=np.int64)
         own = codes // (MODULE + self.num_states) ** 8
-        moves = np.array([self.entries.get(int(c), (0, 0))[0] for c in codes], dtype=np.int64)
-        new = np.array([self.entries.get(int(c), (0, int(o)))[1] for c, o in zip(codes, own)], dtype=np.int64)
-        return moves, new
+        found = [self.entries.get(c, (0, o)) for c, o in zip(codes.tolist(), own.tolist(), strict=True)]
+        moves = np.array([m for m, _ in found], dtype=np.int64).reshape(-1)
+        return moves, np.array([s for _, s in found], dtype=np.int64).reshape(-1)
 
     def to_rules(self, name: str | None = None, comment: str = "") -> str:
         """The table as an exclusive rule file: one rule per merged group of neighbourhoods with the
@@ -243,7 +245,10 @@ class StateTable:
         n = self.num_states
         size = (MODULE + n) ** 8
         codes = np.array(sorted(self.entries), dtype=np.int64)
-        lines = [f"# {line}" for line in (comment or f"{self.name}: a tabulated 3x3 policy with states").splitlines()]
+        lines = [
+            f"# {line}"
+            for line in (comment or f"{self.name}: a tabulated 3x3 policy with states").splitlines()
+        ]
         lines += [
             f"name: {name or self.name}",
             "states: " + " ".join(f"{s}={c}" for s, c in zip(self.states, self.letters, strict=True)),
@@ -274,16 +279,22 @@ class StateTable:
                 cells = dict(zip(NEIGHBOURS, pattern, strict=True))
                 lines.append(f"rule T{serial}: {', '.join(actions)}")
                 for row in (2, 1, 0):  # north first
-                    row_symbols = ["@" if (row, col) == (1, 1) else symbols[cells[row, col]] for col in range(3)]
+                    row_symbols = [
+                        "@" if (row, col) == (1, 1) else symbols[cells[row, col]] for col in range(3)
+                    ]
                     lines.append("    " + " ".join(row_symbols))
                 lines.append("")
         if serial == 0:
-            raise ValueError(f"state table {self.name} never moves or changes state: there is no rule to export")
+            raise ValueError(
+                f"state table {self.name} never moves or changes state: there is no rule to export"
+            )
         return "\n".join(lines)
 
 
 @functools.lru_cache(maxsize=512)
-def _merged_group(codes: tuple[int, ...], num_states: int, letters: tuple[str, ...]) -> list[tuple[frozenset[int], ...]]:
+def _merged_group(
+    codes: tuple[int, ...], num_states: int, letters: tuple[str, ...]
+) -> list[tuple[frozenset[int], ...]]:
     """The merged patterns of one group of table entries (same own state, move and new state).
 
     Cached: a search changes a few entries a candidate, so most groups recur unchanged and only
