@@ -220,13 +220,17 @@ class StateTable:
             windows = windows[np.asarray(codes, dtype=np.int64)]
         own = windows[:, 1, 1].astype(np.int64) - MODULE
         seen = windows if rules.num_states > 1 else np.minimum(windows, MODULE)
-        decision = RulePolicy(rules).act(seen, legal_masks_of(windows), np.random.default_rng(0))
-        new = np.where(decision.new_states >= 0, decision.new_states, own)
+        policy, legal = RulePolicy(rules), legal_masks_of(windows)
+        chunk = max(1, 2**24 // max(1, len(rules.rules)))  # RulePolicy.act holds (M, rules, C) words
+        moves = np.zeros(len(windows), dtype=np.int64)
+        set_states = np.zeros(len(windows), dtype=np.int64)
+        for lo in range(0, len(windows), chunk):
+            part = policy.act(seen[lo : lo + chunk], legal[lo : lo + chunk], np.random.default_rng(0))
+            moves[lo : lo + chunk], set_states[lo : lo + chunk] = part.moves, part.new_states
+        new = np.where(set_states >= 0, set_states, own)
         keys = neighbourhood_codes(windows, n_states)
-        act = (decision.moves != 0) | (new != own)
-        entries = {
-            int(k): (int(m), int(s)) for k, m, s in zip(keys[act], decision.moves[act], new[act], strict=True)
-        }
+        act = (moves != 0) | (new != own)
+        entries = {int(k): (int(m), int(s)) for k, m, s in zip(keys[act], moves[act], new[act], strict=True)}
         initial = rules.initial_state if rules.num_states > 1 else 0
         return cls(entries, states, letters, initial, name or f"{rules.name}-table")
 
