@@ -14,7 +14,8 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $@
 
 # Policies of the board. FAST run on the compiled simulator (the learned spaced controller
-# through its exported rule file, the evolved lookup tables as the rule files they are) plus "stay": `make run` evaluates them afresh. SLOW go through
+# through its exported rule file, the evolved lookup tables, stateless and two-state, as the
+# rule files they are) plus "stay": `make run` evaluates them afresh. SLOW go through
 # the exact Python executor: their rows come from the committed database when their policy is
 # unchanged (digest), else they are evaluated. Deterministic, pure policies (the switcher, the
 # spaced checkpoint) play their rounds compiled from remembered decisions, every seed of a task at
@@ -22,7 +23,8 @@ $(STAMP): pyproject.toml constraints.txt
 # budget (tasks below), which the board states.
 FAST := --policy five --policy eight --policy twentytwo --policy stay \
 	--policy baselines/learned/mppo-spaced-shield-r1.rules \
-	--policy baselines/learned/evolved-shield-s1.rules --policy baselines/learned/evolved-steady-s2.rules
+	--policy baselines/learned/evolved-shield-s1.rules --policy baselines/learned/evolved-steady-s2.rules \
+	--policy baselines/learned/evolved-twostate-s1.rules
 SLOW := "--policy random" \
 	"--policy switch" \
 	"--policy baselines/learned/mppo-sync-shield-r1.zip --tasks flat-3x2 flat-10x5" \

@@ -221,7 +221,7 @@ class StateTable:
         own = windows[:, 1, 1].astype(np.int64) - MODULE
         seen = windows if rules.num_states > 1 else np.minimum(windows, MODULE)
         policy, legal = RulePolicy(rules), legal_masks_of(windows)
-        chunk = max(1, 2**24 // max(1, len(rules.rules)))  # RulePolicy.act holds (M, rules, C) words
+        chunk = max(1, 2**22 // max(1, len(rules.rules)))  # RulePolicy.act holds (M, rules, C) words: 128 MiB
         moves = np.zeros(len(windows), dtype=np.int64)
         set_states = np.zeros(len(windows), dtype=np.int64)
         for lo in range(0, len(windows), chunk):
