@@ -27,8 +27,9 @@ a state changes nothing physical, so a move is allowed where the stateless windo
 either state as modules) passes the local-connectivity test. A seed rule set (``--init``, the
 crops; a stateless one acts alike in both states) is tabulated on every neighbourhood and
 shielded, only its acting entries stored; mutations re-draw the move and the new state of
-entries, mostly at neighbourhoods the robots were seen in (``--looks``), and each candidate is written with ``when`` / ``move`` / ``set`` rules and checked by the loader.
-Needs ``--tasks`` (the board's cell score is the fitness). Example::
+entries, mostly at neighbourhoods the robots were seen in (``--looks``), and each candidate is
+written with ``when`` / ``move`` / ``set`` rules and checked by the loader. Needs ``--tasks``
+(the board's cell score is the fitness). Example::
 
     .venv/bin/python train/evolve.py --states 2 --tasks flat-10x5,bumps-h2 --init rules/twentytwo.rules \\
         --init-eight --generations 50 --seed 1 --out runs/evolve/twostate.rules
