@@ -1,7 +1,8 @@
 """The message runtime's tables: asynchrony (rule set x size x runtime), faults, meta-modules.
 
     OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/bench_runtime.py \\
-        --runs 1000 --out benchmarks/results/runtime.jsonl
+        --runs 1000 --workers 2 --out runtime.jsonl
+    .venv/bin/python benchmarks/bench_runtime.py --summarize benchmarks/results/runtime.jsonl.gz
 
 Every run of the message runtime is one seed of ``run_messages`` (seeds 0..runs-1); the core
 rows are the batched Simulator over the same number of worlds and rounds. ``--budget`` (seconds)
@@ -12,6 +13,7 @@ number of runs actually made: never more than were run.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import math
 import multiprocessing
@@ -112,7 +114,7 @@ def wilson_upper(k: int, n: int, z: float = 1.96) -> str:
 def summarize_file(path: str) -> list[dict]:
     """The rows of a ``--out`` file (every run's JSON), in the order they first appear."""
     groups: dict[tuple, list[dict]] = {}
-    with open(path) as f:
+    with gzip.open(path, "rt") if path.endswith(".gz") else open(path) as f:
         for line in f:
             r = json.loads(line)
             groups.setdefault((r["row"], r["rules"], r["shape"]), []).append(r)
@@ -137,7 +139,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1, help="processes for the message-runtime runs")
     ap.add_argument("--variants", default="sync,no-sync", help="message-runtime rows of the async part")
     ap.add_argument("--fault-runs", type=int, default=300, help="runs of each fault and meta-module row")
-    ap.add_argument("--summarize", metavar="JSONL", help="only print the table of an --out file")
+    ap.add_argument("--summarize", metavar="JSONL", help="only print the table of an --out file (.gz too)")
     args = ap.parse_args()
     if args.summarize:
         print_rows(summarize_file(args.summarize))
@@ -157,7 +159,8 @@ def main() -> None:
                 for sched in ("round-robin", "async"):
                     rows.append(core_row(rules, shape, rounds, args.runs, sched))
                 base = RunConfig(rules=rules, shape=shape, rounds=rounds)
-                rows.append(row("messages sync", base))
+                if "sync" in args.variants.split(","):
+                    rows.append(row("messages sync", base))
                 if shape == "10x5" and "no-sync" in args.variants.split(","):
                     nosync = RunConfig(rules=rules, shape=shape, rounds=rounds, sync=False)
                     rows.append(row("messages no-sync", nosync))
