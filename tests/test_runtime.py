@@ -116,8 +116,7 @@ def test_collapsed_flood_reaches_the_modules_the_hop_by_hop_flood_reaches(seed: 
     for flood in ("collapsed", "hops"):
         rt = Runtime(RunConfig(shape="7x4", rounds=1, seed=seed, flood=flood, sense_timeout=1e9))
         dead = 7 * 1 + 3  # inside the block: floods must go round it
-        rt.modules[dead].crashed = True
-        rt.flood.crashed[dead] = True
+        rt.silence(dead)
         origin = rt.modules[7 * 2 + 2 + seed]
         origin.wake()
         rt.loop.run_until(lambda: False, max_time=1e8)  # every hop, not the sense time-out

@@ -338,6 +338,7 @@ class Module:
         dead = {xy for until, xy in self.suspects.values() if until > now}
         x0, y0 = self.pos
         need = {self.id}
+        self.places[self.id] = self.pos  # its own lock can time out too (held by another turn)
         for dx, dy in self.rt.tested[k]:
             if _is_body(category_at(dx, dy)):  # the tested cell's occupant
                 cells: tuple[tuple[int, int], ...] = ((dx, dy),)

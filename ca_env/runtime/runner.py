@@ -179,12 +179,16 @@ class Runtime:
         if cfg.crash and not self.crashed and self.rounds_done >= cfg.crash_round:
             self._crash(cfg.crash)
 
+    def silence(self, i: int) -> None:
+        """Module ``i`` stops answering: its actor drops every message, floods pass it by."""
+        self.modules[i].crashed = True
+        self.flood.crashed[i] = True
+
     def _crash(self, count: int) -> None:
         """Crash ``count`` random modules: they stop answering and stop moving, bodies stay."""
         victims = self.loop.rng.sample(range(self.n), count)
         for i in victims:
-            self.modules[i].crashed = True
-            self.flood.crashed[i] = True
+            self.silence(i)
         self.crashed = victims
         self.live = [i for i in range(self.n) if i not in set(victims)]
         # a crashed module that was a cut vertex leaves the live modules in pieces at once (held
