@@ -6,8 +6,12 @@ A turn (``docs/runtime.md`` has the diagram):
    answers ``REPORT`` with its id, place, state, turn count and 8-cell sensing. The flood
    ends by a time-out (a module cannot know how many will answer).
 2. **synchronize** (optional, on by default) -- if a module in the window has done fewer turns
-   than this one, ``WATCH`` it and wait for its ``TICK``: neighbouring turn counts never differ
-   by more than one, which is what random round-robin guarantees and full asynchrony lacks.
+   than this one, or is docked to a reporting module but its own report was lost, ``WATCH`` it
+   and wait for its ``TICK`` (which carries its report): neighbouring turn counts never differ
+   by more than one, which is what random round-robin guarantees and full asynchrony lacks. The
+   wait has no time limit (a time-out only asks again); a module that cannot finish a turn
+   (``stuck_after`` tries in a row given up) counts a turn in which it does nothing, so its
+   neighbours are never passed over.
 3. **match** the rule set on the view it was told; no match ends the turn.
 4. **lock** every module of the window (itself included) in increasing id order, each
    ``LOCK_GRANT`` a lease that carries the owner's current state; re-match on the locked
@@ -17,9 +21,10 @@ A turn (``docs/runtime.md`` has the diagram):
    happens (its neighbours are locked, so none reads it half-way).
 6. **release** (``UNLOCK``), count the turn, answer waiting watchers, sleep a random time.
 
-Every wait has a time-out, so a crashed module or a lost message costs time, never a
-deadlock; a module that times out repeatedly is suspected dead and left out of locks and
-synchronization (it is still a body in the lattice).
+Every wait for a lock or a helper has a time-out, so a lost message costs time, never a
+deadlock. A crashed module is known to the modules docked to it by their connectors (the
+``sense`` of ``physics``): it is never locked or waited for, and is a body that never moves
+(``dead_as="module"``) or terrain (``dead_as="obstacle"``) to the rules.
 """
 
 from __future__ import annotations
@@ -39,6 +44,9 @@ UNKNOWN = -2  # a cell no reached module senses: it holds no reached module (emp
 UNSEEN_MODULE = -1  # a body is sensed there but did not report (its state is unknown)
 
 IDLE, SENSING, WAITING, LOCKING, ACTING = range(5)
+#: rt.stats keys of the virtual time spent in each phase, summed over modules (IDLE: sleeping)
+PHASE_TIME = ("time_idle", "time_sensing", "time_waiting", "time_locking", "time_acting")
+RESENSE_EVERY = 3  # watch time-outs in a row before a waiting module senses again
 
 
 def _is_body(category: int) -> bool:
@@ -94,10 +102,10 @@ class Module:
         "rule",
         "acks",
         "crashed",
-        "suspects",
-        "strikes",
-        "watch_strikes",
-        "laggards",
+        "aborts",
+        "behind",
+        "watch_misses",
+        "t_phase",
         "places",
         "lease_from",
         "receive",
@@ -124,10 +132,10 @@ class Module:
         self.rule = -1
         self.acks: set[int] = set()
         self.crashed = False
-        self.suspects: dict[int, tuple[float, tuple[int, int]]] = {}  # id -> (until, last place)
-        self.strikes: dict[int, int] = {}  # lock time-outs in a row, per module
-        self.watch_strikes: dict[int, int] = {}  # WATCHes unanswered in a row, per module
-        self.laggards: dict[int, float] = {}  # id -> until when the synchronizer does not wait for it
+        self.aborts = 0  # tries given up in a row since the last counted turn
+        self.behind: set[int] = set()  # watched because they had done fewer turns (not lost reports)
+        self.watch_misses = 0  # watch time-outs in a row of this wait
+        self.t_phase = 0.0  # when the current phase began (for the PHASE_TIME stats)
         self.places: dict[int, tuple[int, int]] = {}  # where the modules to lock were seen
         self.lease_from = 0.0  # when this turn's first lock was asked for
         handlers = (
@@ -149,6 +157,13 @@ class Module:
                 handlers[msg[0]](msg)
 
         self.receive = receive
+
+    def _enter(self, phase: int) -> None:
+        """Change phase, adding the time spent in the one left to its PHASE_TIME counter."""
+        now = self.rt.loop.now
+        self.rt.stats[PHASE_TIME[self.phase]] += now - self.t_phase
+        self.phase = phase
+        self.t_phase = now
 
     # -- sending ---------------------------------------------------------------------------
     def _hops(self, other: tuple[int, int]) -> int:
@@ -182,7 +197,7 @@ class Module:
 
     def _start_sense(self) -> None:
         self.q += 1
-        self.phase = SENSING
+        self._enter(SENSING)
         self.reports = {self.id: (self.pos, self.state, self.turns, self.rt.physics.sense(self.id), 0)}
         if self.rt.cfg.flood == "hops":
             self.last_seen[self.id] = self.q
@@ -241,11 +256,10 @@ class Module:
             at[off] = e
         sensed_module = MODULE if self.rt.rules.num_states == 1 else UNSEEN_MODULE
         cats: dict[tuple[int, int], int] = {}
-        if self.rt.cfg.dead_as == "obstacle":  # a body suspected dead is terrain to the rules
-            now = self.rt.loop.now
-            for until, (x, y) in self.suspects.values():
-                if until > now and (x - x0, y - y0) not in ids:
-                    cats[(x - x0, y - y0)] = OBSTACLE
+        dead = self._dead(entries)
+        if self.rt.cfg.dead_as == "obstacle":  # a dead body is terrain to the rules
+            for off in dead:
+                cats[off] = OBSTACLE
 
         def category_at(dx: int, dy: int) -> int:
             c = cats.get((dx, dy))
@@ -278,45 +292,79 @@ class Module:
                     return e[3][8 + f]
             return None
 
-        return category_at, id_at
+        return category_at, id_at, dead
+
+    def _dead(self, entries: dict[int, tuple]) -> dict[tuple[int, int], int]:
+        """Offset -> id of every dead module docked to a module in ``entries``: the connector
+        says so (``Physics.sense``), no time-out involved."""
+        x0, y0 = self.pos
+        out: dict[tuple[int, int], int] = {}
+        for e in entries.values():
+            sensed = e[3]
+            if 0 in sensed[12:16]:
+                for f, (fx, fy) in enumerate(FACES):
+                    if sensed[12 + f] == 0:
+                        out[(e[0][0] + fx - x0, e[0][1] + fy - y0)] = sensed[8 + f]
+        return out
+
+    def _to_watch(self) -> dict[int, tuple[int, int]]:
+        """Who this turn must hear from before it may run (id -> place): every module of the
+        window that reported fewer turns than this one, and every live module of the window
+        that is docked to a reporting module but whose own report did not come (lost)."""
+        sx, sy = self.rt.window
+        x0, y0 = self.pos
+        reports = self.reports
+        mine = self.turns
+        out: dict[int, tuple[int, int]] = {}
+        docked: set[int] = set()
+        for j, e in reports.items():
+            xy = e[0]
+            if e[2] < mine and abs(xy[0] - x0) <= sx and abs(xy[1] - y0) <= sy:
+                out[j] = xy
+            docked.update(e[3][8:12])
+        docked.difference_update(reports)
+        docked.discard(-1)
+        if docked:  # modules named by a connector that did not report: lost, dead, or far
+            for e in reports.values():
+                sensed = e[3]
+                for f in range(4):
+                    n = sensed[8 + f]
+                    if n in docked and sensed[12 + f] == 1:
+                        fx, fy = FACES[f]
+                        px, py = e[0][0] + fx, e[0][1] + fy
+                        if abs(px - x0) <= sx and abs(py - y0) <= sy:
+                            out[n] = (px, py)
+        return out
 
     def _sense_done(self, q: int) -> None:
         if q != self.q or self.phase != SENSING:
             return
+        self._synchronized()
+
+    def _synchronized(self) -> None:
+        """-- 2. synchronize, then 3. match and 4. lock."""
         rt = self.rt
-        now = rt.loop.now
-        for j in self.reports:  # a module that answered is alive, whatever its lock time-outs said
-            if j in self.suspects:
-                del self.suspects[j]
-            self.strikes.pop(j, None)
-        # -- 2. synchronize: wait for any neighbour that is a turn behind
         if rt.cfg.sync:
-            sx, sy = rt.window
-            lag = [
-                j
-                for j, (xy, _s, turns, _sn, _h) in self.reports.items()
-                if turns < self.turns
-                and abs(xy[0] - self.pos[0]) <= sx
-                and abs(xy[1] - self.pos[1]) <= sy
-                and not self._suspected(j, now)
-                and self.laggards.get(j, 0.0) <= now
-            ]
-            if lag:
-                self.phase = WAITING
-                self.pending_watch = set(lag)
-                for j in lag:
-                    hops = self.reports[j][4]
-                    self._send(j, (P.WATCH, self.id, self.q, self.turns, hops), hops)
-                rt.loop.call_later(rt.cfg.watch_timeout, self._watch_timeout, self.q)
+            ask = self._to_watch()
+            if ask:  # wait for them: no time limit, a time-out only asks again
+                if self.phase != WAITING:
+                    self._enter(WAITING)
+                    self.watch_misses = 0
+                self.pending_watch = set(ask)
+                self.behind = {j for j in ask if j in self.reports}
+                for j, place in ask.items():
+                    self._watch(j, place)
+                rt.loop.call_later(self._watch_wait(), self._watch_timeout, self.q)
                 return
         # -- 3. match
-        category_at, id_at = self._view(self.reports)
+        category_at, id_at, dead = self._view(self.reports)
         k = match_first(rt.compiled, category_at)
         if k < 0 or (rt.rules.rules[k].move == 0 and rt.rules.rules[k].set_state < 0):
+            rt.stats["noop_turns"] += 1
             self._finish()
             return
         # -- 4. lock the cells the rule tested, with their owners, in increasing id order
-        need = self._owners(k, category_at, id_at, now)
+        need = self._owners(k, category_at, id_at, dead)
         if need is None:
             rt.stats["intruders"] += 1
             self._finish(aborted=True)
@@ -326,16 +374,20 @@ class Module:
         self.lockset = sorted(need)
         self.idx = 0
         self.granted = {}
-        self.phase = LOCKING
+        self._enter(LOCKING)
         self._acquire_next()
 
-    def _owners(self, k: int, category_at, id_at, now: float) -> set[int] | None:
+    def _watch(self, j: int, place: tuple[int, int]) -> None:
+        hops = self.reports[j][4] if j in self.reports else self._hops(place)
+        self.places[j] = place
+        self._send(j, (P.WATCH, self.id, self.q, self.turns, hops), hops)
+
+    def _owners(self, k: int, category_at, id_at, dead: dict[tuple[int, int], int]) -> set[int] | None:
         """The modules to lock for rule k: the occupant of every tested cell, and for a tested
         cell with no module every module that could move into it (its 3x3); None when one of
         them is a body whose id nobody told (no report, no reporting module docked to it).
         A body that did not report but is known by a docked neighbour is asked for its lock
-        like the others: if it has crashed, the lock times out and strikes it (``_suspect``)."""
-        dead = {xy for until, xy in self.suspects.values() if until > now}
+        like the others; a dead one (its connectors say so) is not: it never moves."""
         x0, y0 = self.pos
         need = {self.id}
         self.places[self.id] = self.pos  # its own lock can time out too (held by another turn)
@@ -345,54 +397,56 @@ class Module:
             else:  # whoever could move into it
                 cells = tuple((dx + mx, dy + my) for mx, my in MOORE)
             for c in cells:
-                if not _is_body(category_at(*c)):
+                if c in dead or not _is_body(category_at(*c)):
                     continue
-                place = (c[0] + x0, c[1] + y0)
                 j = id_at(*c)
                 if j is None:
-                    if place not in dead:
-                        return None
-                elif not self._suspected(j, now):
-                    need.add(j)
-                    self.places[j] = place
+                    return None
+                need.add(j)
+                self.places[j] = (c[0] + x0, c[1] + y0)
         return need
 
-    def _suspected(self, j: int, now: float) -> bool:
-        s = self.suspects.get(j)
-        return s is not None and s[0] > now
-
-    def _suspect(self, j: int, xy: tuple[int, int]) -> None:
-        self.suspects[j] = (self.rt.loop.now + self.rt.cfg.suspect_time, xy)
-        self.rt.stats["suspicions"] += 1
-
     # -- 2'. the synchronizer ------------------------------------------------------------------
+    def _tick(self, to: int, q: int, hops: int) -> None:
+        """``TICK``: my turn count and my report (what a lost ``REPORT`` would have said)."""
+        sensed = self.rt.physics.sense(self.id)
+        self._send(to, (P.TICK, self.id, q, self.pos, self.state, self.turns, sensed, hops), hops)
+
     def _on_watch(self, msg: tuple) -> None:
         _, src, q, wanted, hops = msg
         if self.turns >= wanted:
-            self._send(src, (P.TICK, self.id, q, self.turns), hops)
-        else:
+            self._tick(src, q, hops)
+        elif not any(w[0] == src and w[1] == q for w in self.watchers):  # asked again: one is enough
             self.watchers.append((src, q, wanted, hops))
 
     def _on_tick(self, msg: tuple) -> None:
-        _, src, q, _turns = msg
-        if self.phase == WAITING and q == self.q:
-            self.watch_strikes.pop(src, None)
+        _, src, q, xy, state, turns, sensed, hops = msg
+        if self.phase == WAITING and q == self.q and src in self.pending_watch:
+            self.reports[src] = (xy, state, turns, sensed, hops)
             self.pending_watch.discard(src)
             if not self.pending_watch:
-                self._start_sense()
+                self.watch_misses = 0
+                if self.behind:  # they have moved on since the flood: look again
+                    self._start_sense()
+                else:  # lost reports made good: the flood's view stands, ask whoever it names now
+                    self._synchronized()
 
     def _watch_timeout(self, q: int) -> None:
         if self.phase == WAITING and q == self.q:
             self.rt.stats["watch_timeouts"] += 1
-            now = self.rt.loop.now
-            for j in self.pending_watch:
-                self.watch_strikes[j] = self.watch_strikes.get(j, 0) + 1
-                if self.watch_strikes[j] >= self.rt.cfg.strikes:
-                    # not waited for a while; still locked: a laggard may well be alive
-                    self.laggards[j] = now + self.rt.cfg.suspect_time
-                    self.watch_strikes.pop(j)
-                    self.rt.stats["laggards"] += 1
-            self._start_sense()
+            self.watch_misses += 1
+            if self.watch_misses % RESENSE_EVERY == 0:  # the watched one may have moved or died
+                self._start_sense()
+                return
+            for j in self.pending_watch:  # nobody is passed over: ask again
+                self._watch(j, self.places[j])
+            self.rt.loop.call_later(self._watch_wait(), self._watch_timeout, self.q)
+
+    def _watch_wait(self) -> float:
+        """How long before asking again: a module a turn behind answers when its turn is done
+        (``watch_timeout``); one whose report was lost answers at once (``sense_timeout``)."""
+        cfg = self.rt.cfg
+        return cfg.watch_timeout if self.behind & self.pending_watch else cfg.sense_timeout
 
     # -- 4. locks (owner side) -------------------------------------------------------------
     def _on_lock_req(self, msg: tuple) -> None:
@@ -445,7 +499,6 @@ class Module:
             self._send(src, (P.UNLOCK, self.id, req), self._hops(xy))
             return
         self.granted[src] = (xy, state, sensed)
-        self.strikes.pop(src, None)
         self.idx += 1
         self._acquire_next()
 
@@ -455,10 +508,6 @@ class Module:
         rt = self.rt
         rt.stats["lock_timeouts"] += 1
         j = self.lockset[idx]
-        self.strikes[j] = self.strikes.get(j, 0) + 1
-        if self.strikes[j] >= rt.cfg.strikes:
-            self._suspect(j, self.places[j])
-            self.strikes.pop(j)
         # give up this turn: return what is held, cancel the pending request, back off
         self._send(j, (P.UNLOCK, self.id, req), self._hops(self.places[j]))
         self._release_all()
@@ -476,8 +525,8 @@ class Module:
         moved_away = {xy for xy, _s, _sn in self.granted.values()}
         merged = {j: e for j, e in merged.items() if e[0] not in moved_away}
         merged.update({j: (xy, st, 0, sn, 0) for j, (xy, st, sn) in self.granted.items()})
-        category_at, id_at = self._view(merged)
-        need = self._owners(self.rule, category_at, id_at, rt.loop.now)
+        category_at, id_at, dead = self._view(merged)
+        need = self._owners(self.rule, category_at, id_at, dead)
         if need is None or not need <= set(self.granted):
             rt.stats["intruders"] += 1  # the neighbourhood changed before it was locked
             self._release_all()
@@ -488,6 +537,7 @@ class Module:
             rt.stats["stale_views"] += 1
         rule = rt.rules.rules[k] if k >= 0 else None
         if rule is None or (rule.move == 0 and rule.set_state < 0):
+            rt.stats["noop_turns"] += 1
             self._release_all()
             self._finish()
             return
@@ -499,7 +549,7 @@ class Module:
             self._finish(aborted=True)
             return
         self.rule = k
-        self.phase = ACTING
+        self._enter(ACTING)
         d = rule.move
         if d == 0:  # a state change, made while every neighbour that could read it is locked
             rt.physics.set_state(self.id, rule.set_state)
@@ -528,12 +578,13 @@ class Module:
                 rt.meta.coordinate(self, "corner", lambda: self._send(pivot, help_req, 1))
             else:
                 self._send(pivot, help_req, 1)
-        else:  # -- 5. a slide: the surface modules confirm
+        else:  # -- 5. a slide: the surface modules confirm (a dead one holds still anyway)
             perp = ((1, 0), (-1, 0)) if dx == 0 else ((0, 1), (0, -1))
             pair = None
             for nx, ny in perp:
-                if (nx, ny) in ids and (dx + nx, dy + ny) in ids:
-                    pair = (ids[(nx, ny)], ids[(dx + nx, dy + ny)])
+                a, b = (nx, ny), (dx + nx, dy + ny)
+                if (a in ids or a in dead) and (b in ids or b in dead):
+                    pair = tuple(ids[c] for c in (a, b) if c in ids)
                     break
             if pair is None:
                 rt.stats["no_helper"] += 1
@@ -542,6 +593,9 @@ class Module:
                 return
             self.acks = set(pair)
             req = self.req
+            if not pair:  # both surface modules are dead: nothing to ask
+                self._moved(rt.physics.move(self.id, d))
+                return
 
             def ask() -> None:
                 for j in pair:
@@ -596,18 +650,25 @@ class Module:
 
     # -- 6. end of turn ---------------------------------------------------------------------
     def _finish(self, aborted: bool = False) -> None:
+        """End the turn. An aborted try is retried after a back-off, unless it is the
+        ``stuck_after``-th in a row: then it counts as a turn in which the module did nothing
+        (a round-robin turn whose rule did not fire), so its neighbours need not pass it over."""
         rt = self.rt
-        self.phase = IDLE
+        self._enter(IDLE)
         if aborted:
             rt.stats["aborted_turns"] += 1
-            rt.next_wake(self, backoff=True)
-            return
+            self.aborts += 1
+            if self.aborts < rt.cfg.stuck_after:
+                rt.next_wake(self, backoff=True)
+                return
+            rt.stats["stuck_turns"] += 1
+        self.aborts = 0
         self.turns += 1
         if self.watchers:
             keep = []
             for origin, q, wanted, hops in self.watchers:
                 if self.turns >= wanted:
-                    self._send(origin, (P.TICK, self.id, q, self.turns), hops)
+                    self._tick(origin, q, hops)
                 else:
                     keep.append((origin, q, wanted, hops))
             self.watchers = keep

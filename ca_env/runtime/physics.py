@@ -33,6 +33,7 @@ class Physics:
             raise ValueError("two modules share a cell")
         self._solid: dict[Cell, bool] = {}  # memo of terrain.is_obstacle (the terrain is static)
         self._sensed: dict[int, tuple[int, ...]] = {}  # memo of sense(), dropped round each move
+        self.dead: set[int] = set()  # modules that lost power (a crash): they never move again
         # the same occupancy as ``at``, as an array for the compiled sense flood (runtime.flood):
         # grid[y - grid_y0, x - grid_x0] is the module id there or -1, with GRID_PAD cells of room
         self.grid = np.empty((0, 0), dtype=np.int64)
@@ -60,7 +61,10 @@ class Physics:
     def sense(self, module: int) -> tuple[int, ...]:
         """What a module's own sensors see: the categories of its 8 surrounding cells (MOORE order),
         reduced to empty / obstacle / module (sensors see bodies, not states), then who is docked
-        on each of its 4 face connectors (FACES order, -1 for none): 12 numbers."""
+        on each of its 4 face connectors (FACES order, -1 for none), then whether each docked
+        neighbour is powered (1, 0 for a dead one, -1 for none): 16 numbers. The last four are
+        the connector's own line, a local electrical signal, not a message: it is neither lost
+        nor late, so a crash is known to the modules docked to the dead one without a time-out."""
         memo = self._sensed.get(module)
         if memo is not None:
             return memo
@@ -69,8 +73,9 @@ class Physics:
         for dx, dy in MOORE:
             c = self.category(x + dx, y + dy)
             out.append(MODULE if c >= MODULE else c)
-        for dx, dy in FACES:
-            out.append(self.at.get((x + dx, y + dy), -1))
+        docked = [self.at.get((x + dx, y + dy), -1) for dx, dy in FACES]
+        out += docked
+        out += [-1 if n < 0 else int(n not in self.dead) for n in docked]
         memo = self._sensed[module] = tuple(out)
         return memo
 
@@ -148,6 +153,12 @@ class Physics:
             m = self.at.get((x + dx, y + dy))
             if m is not None:
                 sensed.pop(m, None)
+
+    def kill(self, module: int) -> None:
+        """``module`` loses power: its body stays, its docked neighbours' connectors say so."""
+        self.dead.add(module)
+        x, y = self.pos[module]
+        self._forget_sensing(x, y)
 
     def set_state(self, module: int, s: int) -> None:
         self.state[module] = s

@@ -6,8 +6,9 @@ A message is a tuple ``(kind, sender, payload...)`` so the event loop stays chea
   window: "tell me who you are". Each receiver answers with ``REPORT`` and forwards once.
 * ``REPORT (query, id, xy, state, turns, sensed, hops)`` -- a module's own state and its
   8-cell sensing, relayed back to the origin (``hops`` messages).
-* ``WATCH (turns)`` / ``TICK (turns)`` -- the local synchronizer: "tell me when you have done
-  ``turns`` turns"; answered when it is true.
+* ``WATCH (turns)`` / ``TICK (xy, state, turns, sensed)`` -- the local synchronizer: "tell me
+  when you have done ``turns`` turns"; answered when it is true, with what a ``REPORT`` says (a
+  WATCH also stands in for a lost report).
 * ``LOCK_REQ (request)`` / ``LOCK_GRANT (request, xy, state, sensed)`` / ``UNLOCK (request)``
   -- local mutual exclusion; a grant carries the owner's state so the mover re-checks its rule
   on locked data; a grant is a lease that expires unless released.

@@ -15,7 +15,7 @@ from ca_env.runtime import protocol as P
 from ca_env.runtime.flood import Flood
 from ca_env.runtime.loop import EventLoop
 from ca_env.runtime.meta import HOPS_PER_CELL_HOP, MODULES_PER_CELL, MetaCells
-from ca_env.runtime.module import Module, compile_rules
+from ca_env.runtime.module import PHASE_TIME, Module, compile_rules
 from ca_env.runtime.physics import Physics
 
 DEFAULT_TIME_UNIT = 0.01  # seconds per unit of virtual time where time is real (ray_actors)
@@ -27,13 +27,15 @@ STAT_KEYS = (
     "lease_aborts",
     "watch_timeouts",
     "act_timeouts",
-    "suspicions",
-    "laggards",
     "intruders",
     "stale_views",
     "no_helper",
     "aborted_turns",
+    "stuck_turns",
+    "noop_turns",
+    *PHASE_TIME,
 )
+STALL_ROUNDS = 10  # `stalled`: no module moved in this many rounds (of live modules' turns)
 
 
 @dataclass
@@ -56,15 +58,15 @@ class RunConfig:
     sense_timeout: float = 30.0  # how long a sense flood collects reports
     lock_timeout: float = 40.0  # wait for one grant / a helper before giving the turn up
     lease: float = 120.0  # a grant not released by then expires
-    watch_timeout: float = 150.0  # wait for a lagging neighbour; `strikes` misses: suspect it
-    suspect_time: float = 400.0  # how long a suspected module is left out
-    strikes: int = 3  # lock time-outs on one module before it is suspected
+    watch_timeout: float = 150.0  # ask a neighbour a turn behind again after this (never stop
+    # waiting; one whose report was lost is asked again after sense_timeout)
+    stuck_after: int = 3  # tries given up in a row before one counts as a turn that does nothing
     backoff_mean: float = 6.0  # mean extra sleep after an aborted turn
     loss: float = 0.0  # probability that one hop loses a message
     crash: int = 0  # modules that crash (stop answering) ...
     crash_round: int = 10  # ... once this many rounds are done
-    dead_as: str = "module"  # what the rules see in a module suspected dead: module (a body that
-    # never moves) or obstacle (terrain: the rule sets that climb obstacles climb over it)
+    dead_as: str = "module"  # what the rules see in a dead module (its docked neighbours'
+    # connectors tell): module (a body that never moves) or obstacle (terrain, gone round as such)
     max_time_factor: float = 10.0  # give up (a deadlock) after rounds * (sleep + 2 sense) * this
     meta: bool = False  # each lattice cell is a 2x2 meta-module (ca_env.runtime.meta)
     log: bool = False  # keep (round, step, module, rule) for each fired rule (sequential only)
@@ -106,7 +108,7 @@ class Runtime:
         self.flood = Flood(cfg.seed, self.window, cfg.relay_margin, len(self.modules))
         self.n = len(self.modules)
         self.live = list(range(self.n))
-        self.stats = dict.fromkeys(STAT_KEYS, 0)
+        self.stats: dict[str, float] = dict.fromkeys(STAT_KEYS, 0)
         self.turns = 0
         self.fired = 0
         self.rule_counts = [0] * len(self.rules.rules)
@@ -183,6 +185,7 @@ class Runtime:
         """Module ``i`` stops answering: its actor drops every message, floods pass it by."""
         self.modules[i].crashed = True
         self.flood.crashed[i] = True
+        self.physics.kill(i)
 
     def _crash(self, count: int) -> None:
         """Crash ``count`` random modules: they stop answering and stop moving, bodies stay."""
@@ -241,6 +244,9 @@ class Runtime:
             "disconnected_round": self.split_round,
             "components": phys.components(live),
             "stalled_rounds": self.rounds_done - self.last_move_round,
+            # no module moved in the last STALL_ROUNDS rounds, while the live ones kept taking
+            # turns (a round is len(live) turns, so rounds_done counts only turns taken)
+            "stalled": self.rounds_done - self.last_move_round >= STALL_ROUNDS,
             "messages": loop.messages,
             "messages_per_move": loop.messages / moves,
             "messages_by_type": {P.NAMES[k]: v for k, v in sorted(loop.by_kind.items())},
@@ -254,7 +260,7 @@ class Runtime:
             "physical_modules": self.n * (MODULES_PER_CELL if cfg.meta else 1),
             "module_sub_moves": self.meta.sub_moves() if self.meta else self.fired,
             "loss": cfg.loss,
-            **self.stats,
+            **{k: round(v, 3) if isinstance(v, float) else v for k, v in self.stats.items()},
         }
         return out
 
