@@ -87,7 +87,8 @@ def summarize(label: str, rounds: int, results: list[dict], seconds: float | Non
         "cut_by_crash": sum(1 for r in results if r.get("cut_by_crash")),
         "held_by_dead": sum(1 for r in results if r.get("splits_held_by_dead")),
         "incomplete": sum(1 for r in results if not r["completed"]),
-        "stalled": sum(1 for r in results if r["stalled_rounds"] >= 10),
+        "stalled": sum(1 for r in results if r.get("stalled", r["stalled_rounds"] >= 10)),
+        "stuck_turns": sum(r.get("stuck_turns", 0) for r in results),
         "rejected": sum(r["rejected_moves"] for r in results),
         "lost": sum(r["lost_messages"] for r in results),
         "physical_modules": results[0]["physical_modules"],
@@ -133,7 +134,12 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=float("inf"), help="seconds per message-runtime row")
     ap.add_argument("--rules", default="five,eight,twentytwo")
     ap.add_argument("--sizes", default="10x5,20x10")
-    ap.add_argument("--parts", default="async,faults,meta,flood")
+    ap.add_argument(
+        "--parts",
+        default="async,loss,faults,meta,flood",
+        help="async (rule set x size x runtime, --runs a row), loss (1%% and 5%% message loss, --runs "
+        "a row), faults (crashes, --fault-runs a row), meta, flood",
+    )
     ap.add_argument("--flood-runs", type=int, default=200, help="runs of each flood-check row")
     ap.add_argument("--out", help="append every run's JSON here")
     ap.add_argument("--workers", type=int, default=1, help="processes for the message-runtime runs")
@@ -165,6 +171,11 @@ def main() -> None:
                     nosync = RunConfig(rules=rules, shape=shape, rounds=rounds, sync=False)
                     rows.append(row("messages no-sync", nosync))
                 print_rows(rows[-4:])
+    if "loss" in parts:
+        for loss in (0.01, 0.05):
+            cfg = RunConfig(shape="10x5", rounds=40, loss=loss)
+            rows.append(row(f"messages sync, loss {loss:.0%}", cfg))
+            print_rows(rows[-1:])
     if "faults" in parts:
         faults = [
             (f"crash 1, dead as {d}", RunConfig(rules=r, shape="10x5", rounds=40, crash=1, dead_as=d))
@@ -173,8 +184,6 @@ def main() -> None:
         ]
         faults += [
             ("crash 3, dead as module", RunConfig(shape="10x5", rounds=40, crash=3)),
-            ("loss 1%", RunConfig(shape="10x5", rounds=40, loss=0.01)),
-            ("loss 5%", RunConfig(shape="10x5", rounds=40, loss=0.05)),
         ]
         for label, cfg in faults:
             rows.append(row(f"messages sync, {label}", cfg, args.fault_runs))
@@ -198,7 +207,8 @@ def main() -> None:
 def print_rows(rows: list[dict]) -> None:
     cols = ["rules", "shape", "runtime", "runs", "rounds", "splits", "splits_95", "velocity"]
     cols += ["messages_per_move", "lock_waits_per_move", "max_components", "cut_by_crash", "held_by_dead"]
-    cols += ["incomplete", "stalled", "rejected", "lost", "physical_modules", "sub_moves_per_move", "seconds"]
+    cols += ["incomplete", "stalled", "stuck_turns", "rejected", "lost", "physical_modules"]
+    cols += ["sub_moves_per_move", "seconds"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))
     for r in rows:

@@ -573,7 +573,9 @@ class Module:
                 return
             self.acks = {pivot}
             req = self.req
-            help_req = (P.HELP_REQ, self.id, req, d)
+            # the pivot actuates only while this request still holds its lock and before this
+            # module's act time-out (after which it releases its locks): clocks, not message times
+            help_req = (P.HELP_REQ, self.id, req, d, rt.loop.now + rt.cfg.lock_timeout)
             if rt.meta is not None:  # the cell's own modules get ready first
                 rt.meta.coordinate(self, "corner", lambda: self._send(pivot, help_req, 1))
             else:
@@ -594,7 +596,7 @@ class Module:
             self.acks = set(pair)
             req = self.req
             if not pair:  # both surface modules are dead: nothing to ask
-                self._moved(rt.physics.move(self.id, d))
+                self._slide()
                 return
 
             def ask() -> None:
@@ -609,7 +611,11 @@ class Module:
 
     # -- 5. acting ------------------------------------------------------------------------
     def _on_help_req(self, msg: tuple) -> None:
-        _, src, req, d = msg
+        _, src, req, d, deadline = msg
+        if self.holder != (src, req) or self.rt.loop.now >= deadline:  # too late: locks may be gone
+            self.rt.stats["late_acts"] += 1
+            self._send(src, (P.HELP_DONE, self.id, req, False), 1)
+            return
         ok = self.rt.physics.move(src, d, actuator=self.id)
         self._send(src, (P.HELP_DONE, self.id, req, ok), 1)
 
@@ -627,8 +633,18 @@ class Module:
         if self.phase == ACTING and req == self.req:
             self.acks.discard(src)
             if not self.acks:
-                rule = self.rt.rules.rules[self.rule]
-                self._moved(self.rt.physics.move(self.id, rule.move))
+                self._slide()
+
+    def _slide(self) -> None:
+        """Slide, unless a lease of this turn could have run out (its owner may have granted it
+        to another turn): then the turn is given up, whatever the messages' timing was."""
+        rt = self.rt
+        if rt.loop.now >= self.lease_from + rt.cfg.lease:
+            rt.stats["late_acts"] += 1
+            self._release_all()
+            self._finish(aborted=True)
+            return
+        self._moved(rt.physics.move(self.id, rt.rules.rules[self.rule].move))
 
     def _act_timeout(self, req: int) -> None:
         if self.phase == ACTING and req == self.req:
@@ -639,8 +655,9 @@ class Module:
     def _moved(self, ok: bool) -> None:
         rt = self.rt
         rule = rt.rules.rules[self.rule]
-        if ok:
-            self.pos = rt.physics.pos[self.id]
+        if ok:  # odometry: where the move it made takes it (no encoder read to wait for)
+            dx, dy = STEP[rule.move]
+            self.pos = (self.pos[0] + dx, self.pos[1] + dy)
             if rule.set_state >= 0:
                 rt.physics.set_state(self.id, rule.set_state)
                 self.state = rule.set_state

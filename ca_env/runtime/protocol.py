@@ -12,8 +12,9 @@ A message is a tuple ``(kind, sender, payload...)`` so the event loop stays chea
 * ``LOCK_REQ (request)`` / ``LOCK_GRANT (request, xy, state, sensed)`` / ``UNLOCK (request)``
   -- local mutual exclusion; a grant carries the owner's state so the mover re-checks its rule
   on locked data; a grant is a lease that expires unless released.
-* ``HELP_REQ (request, direction)`` / ``HELP_DONE (request, ok)`` -- a corner (NE, SE, SW, NW)
-  move is actuated by the pivot module.
+* ``HELP_REQ (request, direction, deadline)`` / ``HELP_DONE (request, ok)`` -- a corner (NE,
+  SE, SW, NW) move is actuated by the pivot module, only while the mover's request still holds
+  the pivot's lock and before ``deadline`` (the mover's act time-out, after which it lets its locks go).
 * ``SUPPORT_REQ (request)`` / ``SUPPORT_ACK (request)`` -- a slide asks the two modules of the
   surface it slides along to confirm they hold still.
 * ``PLAN`` / ``READY`` / ``GO`` / ``DONE`` -- inside a meta-module (``ca_env.runtime.meta``):

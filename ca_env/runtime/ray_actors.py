@@ -11,9 +11,12 @@ module reaches everything through its ``rt``, and in an actor that ``rt`` is a
   messages (a relayed reply is one call; the sense flood is relayed hop by hop, one call per
   hop, so ``RunConfig.flood`` must be ``"hops"``: the collapsed flood reads the lattice).
   There is no sampled delay: the delays are those of Ray and the machine.
-* ``rt.physics`` is a :class:`Hardware`: what a real module's hardware gives it, read from the
-  physics actor -- its own sensing and face connectors, the encoder reading of its own place,
-  actuation (``move``, also of a neighbour it pivots) and its own state register.
+* ``rt.physics`` is a :class:`Hardware`: what a real module's hardware gives it -- its own
+  sensing and face connectors and the encoder reading of its own place, held in a register that
+  the physics actor writes (a fire-and-forget call to every module whose sensing a move
+  changed), so a read never waits on another actor and the mailbox keeps flowing; actuation
+  (``move``, also of a neighbour it pivots: one blocking call, the answer is whether it moved)
+  and its own state register (fire-and-forget).
 * ``rt.record`` / ``rt.turn_done`` report to the physics actor; the sleep between turns is an
   asyncio timer in the module's own actor.
 
@@ -39,7 +42,7 @@ import ray
 
 from ca_env.rulelang import RuleSet, load_rules
 from ca_env.runtime.module import Module
-from ca_env.runtime.physics import FACES
+from ca_env.runtime.physics import FACES, MOORE
 from ca_env.runtime.runner import DEFAULT_TIME_UNIT, STAT_KEYS, RunConfig, Runtime, rule_view
 
 
@@ -124,18 +127,31 @@ class Peer:
         self.handle.receive.remote(msg, time.time())  # the send time: the receiver measures the hop
 
 
-class Hardware:
-    """A module actor's ``rt.physics``: its own sensors, encoder, actuators and state register,
-    read from the physics actor. One reading (place and sensing) serves one event; a move or a
-    state change drops it."""
+Reading = tuple[tuple[int, int], tuple[int, ...]]  # (place, Physics.sense)
 
-    def __init__(self, ident: int, physics: Any, calls: dict[str, int], latency: dict[str, float]) -> None:
+
+class Hardware:
+    """A module actor's ``rt.physics``: its own sensors, encoder, actuators and state register.
+    Place and sensing are a register the physics actor writes whenever they change
+    (``update``): reading it is local, so an event never blocks the actor on a Ray call; only
+    actuation (``move``) waits for the physics' answer."""
+
+    def __init__(
+        self,
+        ident: int,
+        physics: Any,
+        calls: dict[str, int],
+        latency: dict[str, float],
+        reading: Reading | None = None,
+    ) -> None:
         self.id = ident
         self.physics = physics
         self.calls = calls
         self.latency = latency
-        self._reading: tuple[tuple[int, int], tuple[int, ...]] | None = None
+        self._reading = reading
+        self._version = -1
         self.pos = _Encoder(self)
+        self.reads = 0  # register reads (none of them a Ray call)
 
     def _call(self, method: str, *args: Any) -> Any:
         self.calls["physics"] += 1
@@ -149,13 +165,17 @@ class Hardware:
         if module != self.id:
             raise ValueError(f"module {self.id} reaches only its own hardware, not module {module}'s")
 
-    def reading(self) -> tuple[tuple[int, int], tuple[int, ...]]:
+    def reading(self) -> Reading:
         if self._reading is None:
-            self._reading = self._call("hardware", self.id)
+            raise RuntimeError(f"module {self.id}: no hardware reading yet (connect first)")
+        self.reads += 1
         return self._reading
 
-    def forget(self) -> None:
-        self._reading = None
+    def update(self, version: int, reading: Reading) -> None:
+        """The physics writes the register; an older write arriving late is ignored."""
+        if version > self._version:
+            self._version = version
+            self._reading = reading
 
     def sense(self, module: int) -> tuple[int, ...]:
         self._own(module)
@@ -165,17 +185,16 @@ class Hardware:
     def at(self) -> dict[tuple[int, int], int]:
         """Who is docked on each face connector, by cell (what ``Physics.at`` answers for them)."""
         (x, y), sensed = self.reading()
-        return {(x + fx, y + fy): n for (fx, fy), n in zip(FACES, sensed[8:], strict=True) if n >= 0}
+        return {(x + fx, y + fy): n for (fx, fy), n in zip(FACES, sensed[8:12], strict=True) if n >= 0}
 
     def move(self, module: int, d: int, actuator: int | None = None) -> bool:
-        self.forget()
-        ok = bool(self._call("move", module, d, actuator))
-        self.forget()
-        return ok
+        ok, version, reading = self._call("move", module, d, actuator)
+        if ok and module == self.id and reading is not None:  # my own move: my register now
+            self.update(version, reading)
+        return bool(ok)
 
     def set_state(self, module: int, s: int) -> None:
         self._own(module)
-        self.forget()
         self.calls["physics"] += 1
         self.physics.set_state.remote(module, s)
 
@@ -207,10 +226,9 @@ class ModuleRuntime:
         self.modules: list[Peer] = []
         self._bookkeeper: Any = None
 
-    def connect(self, physics: Any, peers: list[Any]) -> None:
+    def connect(self, physics: Any, peers: list[Any], reading: Reading) -> None:
         calls = self.loop.ray_calls
-        self.physics = Hardware(self.ident, physics, calls, self.loop.latency)
-        self.loop.before_event = self.physics.forget
+        self.physics = Hardware(self.ident, physics, calls, self.loop.latency, reading)
         self.modules = [Peer(h, calls) for h in peers]
         self._bookkeeper = physics
 
@@ -243,8 +261,13 @@ class ModuleHost:
     async def identity(self) -> dict:
         return {"module": self.module.id, **_actor_identity()}
 
-    async def connect(self, physics: Any, peers: list[Any]) -> None:
-        self.rt.connect(physics, peers)
+    async def connect(self, physics: Any, peers: list[Any], reading: Reading) -> None:
+        self.rt.connect(physics, peers, reading)
+
+    async def hardware(self, version: int, reading: Reading) -> None:
+        """The physics actor writes this module's sensor register (after a move near it)."""
+        if self.rt.physics is not None:
+            self.rt.physics.update(version, reading)
 
     async def start(self) -> None:
         self.rt.loop.t0 = time.time()
@@ -269,6 +292,7 @@ class ModuleHost:
             "stats": dict(self.rt.stats),
             "ray_calls": dict(loop.ray_calls),
             "latency": dict(loop.latency),
+            "hardware_reads": self.rt.physics.reads if self.rt.physics is not None else 0,
             "errors": list(loop.errors),
         }
 
@@ -282,6 +306,12 @@ class PhysicsHost:
         self.owed: dict[int, int] = {}  # moves made whose record has not come yet, per mover
         self.refused_after_end = 0
         self.t0 = self.t_end = 0.0
+        self.hosts: list[Any] = []  # the module actors, whose sensor registers this one writes
+        self.version = 0  # of the register writes (a later one wins)
+        self.pushes = 0
+
+    def attach(self, hosts: list[Any]) -> None:
+        self.hosts = hosts
 
     def identity(self) -> dict:
         return _actor_identity()
@@ -293,18 +323,38 @@ class PhysicsHost:
     def start(self) -> None:
         self.t0 = time.time()
 
-    def hardware(self, module: int) -> tuple[tuple[int, int], tuple[int, ...]]:
+    def hardware(self, module: int) -> Reading:
         phys = self.rt.physics
         return phys.pos[module], phys.sense(module)
 
-    def move(self, module: int, d: int, actuator: int | None) -> bool:
+    def readings(self) -> list[Reading]:
+        return [self.hardware(i) for i in range(len(self.rt.physics.pos))]
+
+    def move(self, module: int, d: int, actuator: int | None) -> tuple[bool, int, Reading | None]:
+        """Actuate; on a move, write the new sensing into the register of every module whose
+        sensing changed (the mover and the modules round its old and new cells)."""
         if self.done:
             self.refused_after_end += 1
-            return False
-        ok = self.rt.physics.move(module, d, actuator=actuator)
-        if ok:
-            self.owed[module] = self.owed.get(module, 0) + 1
-        return ok
+            return False, self.version, None
+        phys = self.rt.physics
+        old = phys.pos[module]
+        ok = phys.move(module, d, actuator=actuator)
+        if not ok:
+            return False, self.version, None
+        self.owed[module] = self.owed.get(module, 0) + 1
+        self.version += 1
+        new = phys.pos[module]
+        touched = {module}
+        for x, y in (old, new):
+            for dx, dy in MOORE:
+                m = phys.at.get((x + dx, y + dy))
+                if m is not None:
+                    touched.add(m)
+        for m in touched:
+            if m != module or actuator not in (None, module):  # the mover's own call returns it
+                self.hosts[m].hardware.remote(self.version, self.hardware(m))
+                self.pushes += 1
+        return True, self.version, self.hardware(module)
 
     def set_state(self, module: int, s: int) -> None:
         if not self.done or self.owed.get(module, 0):  # a move's new state still lands
@@ -346,6 +396,8 @@ class PhysicsHost:
         out = rt.result()
         out["wall_seconds"] = round(end - self.t0, 3)
         out["refused_after_end"] = self.refused_after_end
+        out["hardware_pushes"] = self.pushes
+        out["hardware_reads"] = sum(r["hardware_reads"] for r in reports)
         out["positions"] = [list(p) for p in rt.physics.pos]
         return out
 
@@ -365,7 +417,8 @@ def run_on_ray_actors(
     ``backend``, ``ray_actors``, ``wall_seconds`` (from the start signal to the last round),
     ``setup_seconds``, ``time_unit``, ``ray_calls`` (made by the module actors, by callee),
     ``ray_calls_per_second``, ``hop_latency_ms`` (mean, send to delivery of a module-to-module
-    call), ``physics_call_ms`` (mean round trip of a hardware read or actuation), ``actors`` (per module: actor id and process id),
+    call), ``physics_call_ms`` (mean round trip of an actuation: the one call a module waits for;
+    sensor reads are local, ``hardware_reads`` of them, written by ``hardware_pushes``), ``actors`` (per module: actor id and process id),
     ``physics_actor``, ``module_turns`` and ``positions`` (where each module ended). Not
     reproducible per seed: the asynchrony is real.
     """
@@ -378,6 +431,7 @@ def run_on_ray_actors(
     setup0 = time.time()
     physics: Any = ray.remote(num_cpus=0)(PhysicsHost).remote(cfg, rules)
     layout = ray.get(physics.layout.remote())
+    readings = ray.get(physics.readings.remote())
     module_actor: Any = ray.remote(num_cpus=0)(ModuleHost)
     hosts: list[Any] = [
         module_actor.remote(cfg, rules, i, p, s, time_unit) for i, (p, s) in enumerate(layout)
@@ -385,7 +439,8 @@ def run_on_ray_actors(
     try:
         actors = ray.get([h.identity.remote() for h in hosts])
         physics_actor = ray.get(physics.identity.remote())
-        ray.get([h.connect.remote(physics, hosts) for h in hosts])
+        ray.get([h.connect.remote(physics, hosts, r) for h, r in zip(hosts, readings, strict=True)])
+        ray.get(physics.attach.remote(hosts))
         setup = time.time() - setup0
         ray.get(physics.start.remote())
         ray.get([h.start.remote() for h in hosts])

@@ -32,6 +32,7 @@ STAT_KEYS = (
     "no_helper",
     "aborted_turns",
     "stuck_turns",
+    "late_acts",
     "noop_turns",
     *PHASE_TIME,
 )
