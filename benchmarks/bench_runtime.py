@@ -49,12 +49,15 @@ def core_row(rules: str, shape: str, rounds: int, runs: int, scheduler: str) -> 
     }
 
 
-def message_row(label: str, base: RunConfig, runs: int, budget: float, sink, pool=None) -> dict:
-    """``runs`` seeds of ``base`` (in worker processes when ``pool`` is given), or as many as
-    fit in ``budget`` seconds."""
+def message_row(
+    label: str, base: RunConfig, runs: int, budget: float, sink, pool=None, first_seed: int = 0
+) -> dict:
+    """``runs`` seeds of ``base`` from ``first_seed`` on (in worker processes when ``pool`` is
+    given), or as many as fit in ``budget`` seconds."""
     t0 = time.time()
     results = []
-    configs = (RunConfig(**{**base.__dict__, "seed": seed}) for seed in range(runs))
+    seeds = range(first_seed, first_seed + runs)
+    configs = (RunConfig(**{**base.__dict__, "seed": seed}) for seed in seeds)
     done = pool.imap(run_messages, configs, chunksize=4) if pool else map(run_messages, configs)
     with tqdm(total=runs, desc=label, leave=False, disable=None) as bar:
         for r in done:
@@ -145,6 +148,13 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=1, help="processes for the message-runtime runs")
     ap.add_argument("--variants", default="sync,no-sync", help="message-runtime rows of the async part")
     ap.add_argument("--fault-runs", type=int, default=300, help="runs of each fault and meta-module row")
+    ap.add_argument(
+        "--first-seed", type=int, default=0, help="message-runtime rows run seeds first..first+runs-1"
+    )
+    ap.add_argument("--gap-runs", type=int, default=16, help="seeds of the no-sync study (--parts gap)")
+    ap.add_argument("--losses", default="0.01,0.05", help="message-loss rates of the loss part")
+    ap.add_argument("--fault-rules", default="five,eight,twentytwo", help="rule sets of the crash rows")
+    ap.add_argument("--dead-as", default="module,obstacle", help="what the dead are, in the crash rows")
     ap.add_argument("--summarize", metavar="JSONL", help="only print the table of an --out file (.gz too)")
     args = ap.parse_args()
     if args.summarize:
@@ -154,7 +164,7 @@ def main() -> None:
     pool = multiprocessing.get_context("spawn").Pool(args.workers) if args.workers > 1 else None
 
     def row(label: str, cfg: RunConfig, runs: int = args.runs) -> dict:
-        return message_row(label, cfg, runs, args.budget, sink, pool)
+        return message_row(label, cfg, runs, args.budget, sink, pool, args.first_seed)
 
     rows = []
     parts = args.parts.split(",")
@@ -172,19 +182,18 @@ def main() -> None:
                     rows.append(row("messages no-sync", nosync))
                 print_rows(rows[-4:])
     if "loss" in parts:
-        for loss in (0.01, 0.05):
+        for loss in (float(v) for v in args.losses.split(",")):
             cfg = RunConfig(shape="10x5", rounds=40, loss=loss)
             rows.append(row(f"messages sync, loss {loss:.0%}", cfg))
             print_rows(rows[-1:])
     if "faults" in parts:
         faults = [
             (f"crash 1, dead as {d}", RunConfig(rules=r, shape="10x5", rounds=40, crash=1, dead_as=d))
-            for r in ("five", "eight", "twentytwo")
-            for d in ("module", "obstacle")
+            for r in args.fault_rules.split(",")
+            for d in args.dead_as.split(",")
         ]
-        faults += [
-            ("crash 3, dead as module", RunConfig(shape="10x5", rounds=40, crash=3)),
-        ]
+        if "five" in args.fault_rules.split(",") and "module" in args.dead_as.split(","):
+            faults.append(("crash 3, dead as module", RunConfig(shape="10x5", rounds=40, crash=3)))
         for label, cfg in faults:
             rows.append(row(f"messages sync, {label}", cfg, args.fault_runs))
             print_rows(rows[-1:])
@@ -200,8 +209,42 @@ def main() -> None:
             cfg = RunConfig(shape=shape, rounds=30, meta=True)
             rows.append(row("messages sync, 2x2 meta-modules", cfg, args.fault_runs))
             print_rows(rows[-1:])
+    if "gap" in parts:
+        gap_table(args.gap_runs, pool)
     print("\n## all rows")
     print_rows(rows)
+
+
+GAP_PHASES = ("time_idle", "time_sensing", "time_waiting", "time_locking", "time_acting")
+
+
+def gap_table(runs: int, pool=None) -> None:
+    """Where the time goes with and without the synchronizer (five rules, 10x5, 30 rounds): per
+    module turn, the virtual time in each phase; turns given up and why; moves per round and
+    per unit of time; the spread of turn counts over modules at the end."""
+    print(f"\n## the no-sync gap (five, 10x5, 30 rounds, seeds 0..{runs - 1})")
+    cols = ["variant", "velocity / round", "velocity / time", "virtual time", "moves", "turns"]
+    cols += ["do-nothing turns", "given-up tries", "intruders", "lock time-outs", "stale views"]
+    cols += [p.replace("time_", "") + " / turn" for p in GAP_PHASES]
+    cols += ["turns min-max"]
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "---|" * len(cols))
+    for sync in (True, False):
+        configs = [RunConfig(rules="five", shape="10x5", rounds=30, seed=s, sync=sync) for s in range(runs)]
+        rs = list(pool.imap(run_messages, configs)) if pool else [run_messages(c) for c in configs]
+        n = len(rs)
+
+        def mean(key: str, rs: list[dict] = rs) -> float:
+            return statistics.mean(r[key] for r in rs)
+
+        turns = mean("rounds") * rs[0]["modules"]
+        cells = ["sync" if sync else "no-sync", f"{mean('velocity'):.4f}", f"{mean('velocity_per_time'):.6f}"]
+        cells += [f"{mean('virtual_time'):.0f}", f"{mean('moves'):.0f}", f"{turns:.0f}"]
+        cells += [f"{mean(k):.0f}" for k in ("noop_turns", "aborted_turns", "intruders", "lock_timeouts")]
+        cells += [f"{mean('stale_views'):.1f}"]
+        cells += [f"{sum(r[p] for r in rs) / n / turns:.1f}" for p in GAP_PHASES]
+        cells += [f"{mean('module_turns_min'):.0f}-{mean('module_turns_max'):.0f}"]
+        print("| " + " | ".join(cells) + " |", flush=True)
 
 
 def print_rows(rows: list[dict]) -> None:

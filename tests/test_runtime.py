@@ -103,8 +103,9 @@ def test_cli_messages_runtime_json_keys(capsys) -> None:
     rc = main(["simulate", "--runtime", "messages", "--shape", "4x3", "--rounds", "5", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
-    for key in ("splits", "velocity", "messages_per_move", "lock_waits_per_move"):
+    for key in ("splits", "velocity", "messages_per_move", "lock_waits_per_move", "stalled"):
         assert key in out
+    assert out["stalled"] is False
     assert out["backend"] == "asyncio"
 
 
@@ -126,26 +127,77 @@ def test_collapsed_flood_reaches_the_modules_the_hop_by_hop_flood_reaches(seed: 
     assert heard["collapsed"] == heard["hops"]
 
 
-def test_a_crashed_module_is_found_through_its_docked_neighbours_and_suspected() -> None:
-    """A crashed module never reports, but the modules docked to it name it, so a rule that
-    tests its cell asks it for its lock, times out and after ``strikes`` misses suspects it:
-    turns go on (no run stops short) instead of aborting forever on an unknown body."""
+def test_a_crashed_module_is_known_by_its_docked_neighbours_connectors() -> None:
+    """A crashed module never reports, but the connectors of the modules docked to it say it is
+    dead (Physics.sense), so it is never asked for a lock or waited for: turns go on (no run
+    stops short), and a module that cannot finish a turn counts one that does nothing."""
+    rt = Runtime(RunConfig(shape="4x3", rounds=1))
+    rt.silence(5)  # inside the block: docked to 1, 4, 6 and 9
+    for j, face in ((1, 0), (9, 2), (4, 1), (6, 3)):  # FACES order: N, E, S, W
+        sensed = rt.physics.sense(j)
+        assert sensed[8 + face] == 5 and sensed[12 + face] == 0
+    assert all(f in (-1, 1) for f in rt.physics.sense(0)[12:])
     outs = [run_messages(RunConfig(shape="10x5", rounds=40, seed=s, crash=1)) for s in (8, 11)]
     for out in outs:
         assert out["completed"] and out["crashed"] == 1
-        assert out["lock_timeouts"] >= RunConfig.strikes and out["suspicions"] > 0
         assert out["splits_held_by_dead"] <= out["splits"]
+    # seed 8: the dead module is on the top surface; the rider that moves onto it is docked to
+    # the dead one only, cannot reach anyone, gives up its turns and counts turns doing nothing
+    assert outs[0]["stuck_turns"] > 0 and outs[0]["stalled"]
     obstacle = run_messages(RunConfig(shape="10x5", rounds=40, seed=8, crash=1, dead_as="obstacle"))
-    assert obstacle["completed"] and obstacle["suspicions"] > 0
+    assert obstacle["completed"]
     with pytest.raises(ValueError, match="dead_as"):
         Runtime(RunConfig(dead_as="ghost"))
 
 
-def test_lost_messages_do_not_split_the_robot() -> None:
-    """Seeds on which 5% message loss split the 10x5 robot while a lock time-out could mark a
-    live module as dead (left out of the lock set, so it moved inside another module's turn):
-    a module that reports is now alive, and the synchronizer's laggards are still locked."""
-    for seed in (1, 153, 288):
-        out = run_messages(RunConfig(shape="10x5", rounds=40, seed=seed, loss=0.05))
-        assert out["completed"] and out["lost_messages"] > 0
-        assert out["splits"] == 0, seed
+@pytest.mark.parametrize(
+    "seed,loss",
+    [(75, 0.01), (215, 0.01), (1, 0.05), (153, 0.05), (288, 0.05)],
+)
+def test_lost_messages_do_not_split_the_robot(seed: int, loss: float) -> None:
+    """Seeds that split the 10x5 robot under message loss: 75 and 215 at 1% (the synchronizer
+    passed over a "laggard" whose WATCH/TICK missed three times, so a turn ran out of
+    round-robin order), 1, 153 and 288 at 5% (a lock time-out marked a live module dead)."""
+    out = run_messages(RunConfig(shape="10x5", rounds=40, seed=seed, loss=loss))
+    assert out["completed"] and out["lost_messages"] > 0
+    assert out["splits"] == 0
+
+
+def _window_lag_at_lock(cfg: RunConfig, monkeypatch: pytest.MonkeyPatch) -> tuple[int, int]:
+    """(lock phases begun, of those with a live module of the window, by the physics' truth,
+    that had done fewer turns than the module starting to lock)."""
+    from ca_env.runtime import module as M
+
+    rt = Runtime(cfg)
+    counts = [0, 0]
+    wx, wy = rt.window
+    phys = rt.physics
+    enter = M.Module._enter
+
+    def checked(self: M.Module, phase: int) -> None:
+        if phase == M.LOCKING:
+            counts[0] += 1
+            x, y = phys.pos[self.id]
+            lag = (
+                rt.modules[j].turns < self.turns
+                and abs(phys.pos[j][0] - x) <= wx
+                and abs(phys.pos[j][1] - y) <= wy
+                for j in rt.live
+            )
+            counts[1] += any(lag)
+        enter(self, phase)
+
+    monkeypatch.setattr(M.Module, "_enter", checked)
+    rt.run()
+    return counts[0], counts[1]
+
+
+def test_no_turn_starts_ahead_of_a_neighbour_under_loss(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With 5% of hops lost, no module ever begins to lock (its turn past the synchronizer)
+    while a live module of its window has done fewer turns: lost reports are asked for, nobody
+    is passed over. Without the synchronizer the same check finds such turns (it can fail)."""
+    began, ahead = _window_lag_at_lock(RunConfig(shape="6x4", rounds=15, seed=3, loss=0.05), monkeypatch)
+    assert began > 50 and ahead == 0
+    nosync = RunConfig(shape="6x4", rounds=15, seed=3, loss=0.05, sync=False)
+    began, ahead = _window_lag_at_lock(nosync, monkeypatch)
+    assert ahead > 0

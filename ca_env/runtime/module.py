@@ -124,7 +124,7 @@ class Module:
         self.watchers: list[tuple[int, int, int, int]] = []  # (origin, query, turns wanted, hops)
         self.pending_watch: set[int] = set()
         self.holder: tuple[int, int] | None = None  # (module, request) holding my lock
-        self.queue: list[tuple[int, int]] = []
+        self.queue: list[tuple[int, int, int]] = []  # (module, request, hops) waiting for my lock
         self.req = 0
         self.lockset: list[int] = []
         self.idx = 0

@@ -7,6 +7,8 @@ in real time, see :mod:`ca_env.runtime.ray_actors` (``--ray-actors modules``).
 
 from __future__ import annotations
 
+from typing import Any
+
 from ca_env.runtime.runner import RunConfig, run_messages
 
 
@@ -17,11 +19,11 @@ def run_on_ray(configs: list[RunConfig], num_cpus: int | None = None) -> list[di
     if not ray.is_initialized():
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
 
-    @ray.remote
     class RunActor:
         def run(self, cfg: RunConfig) -> dict:
             return run_messages(cfg)
 
-    actors = [RunActor.remote() for _ in range(min(len(configs), num_cpus or 2))]
+    actor: Any = ray.remote(RunActor)  # ray ships no stubs: the handle is untyped
+    actors = [actor.remote() for _ in range(min(len(configs), num_cpus or 2))]
     futures = [actors[i % len(actors)].run.remote(cfg) for i, cfg in enumerate(configs)]
     return ray.get(futures)

@@ -160,6 +160,7 @@ class Runtime:
 
     # -- the schedule -----------------------------------------------------------------------
     def _wake_next_in_order(self) -> None:
+        assert self._rng is not None  # the sequential schedule only
         if self._step >= len(self._order):
             self._order = [int(v) for v in self._rng.permutation(self.n)]
             self._step = 0
@@ -244,6 +245,8 @@ class Runtime:
             "splits": self.splits,
             "disconnected_round": self.split_round,
             "components": phys.components(live),
+            "module_turns_min": min((self.modules[i].turns for i in live), default=0),
+            "module_turns_max": max((self.modules[i].turns for i in live), default=0),
             "stalled_rounds": self.rounds_done - self.last_move_round,
             # no module moved in the last STALL_ROUNDS rounds, while the live ones kept taking
             # turns (a round is len(live) turns, so rounds_done counts only turns taken)
