@@ -39,7 +39,9 @@ COLUMNS = (
     "ray_calls",
     "ray_calls_per_second",
     "hop_latency_ms",
-    "physics_call_ms",
+    "physics_call_ms",  # actuation round trips only: sensor reads are a local register
+    "hardware_reads",
+    "hardware_pushes",
 )
 
 

@@ -88,3 +88,22 @@ def test_a_module_reads_only_its_own_hardware() -> None:
     for read in (lambda: hw.sense(4), lambda: hw.pos[4], lambda: hw.set_state(4, 1)):
         with pytest.raises(ValueError, match="module 3 reaches only its own hardware, not module 4"):
             read()
+
+
+def test_hardware_reads_are_a_local_register_the_physics_writes() -> None:
+    """A module actor's sensor reads never call the physics actor (they would block its mailbox):
+    they read a register; a write that arrives after a newer one is ignored."""
+    from ca_env.runtime.ray_actors import Hardware
+
+    calls = {"modules": 0, "physics": 0}
+    first = ((2, 0), (0,) * 8 + (-1,) * 4 + (-1,) * 4)
+    hw = Hardware(3, physics=None, calls=calls, latency={}, reading=first)
+    assert hw.sense(3) == first[1] and hw.pos[3] == (2, 0) and hw.at == {}
+    assert calls["physics"] == 0 and hw.reads == 3
+    moved = ((3, 0), (0,) * 8 + (4, -1, -1, -1) + (1, -1, -1, -1))
+    hw.update(5, moved)
+    hw.update(4, first)  # late: an older write
+    assert hw.pos[3] == (3, 0) and hw.at == {(3, 1): 4}
+    assert calls["physics"] == 0
+    with pytest.raises(RuntimeError, match="no hardware reading"):
+        Hardware(1, physics=None, calls=calls, latency={}).sense(1)
