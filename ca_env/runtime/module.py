@@ -103,6 +103,7 @@ class Module:
         "acks",
         "crashed",
         "aborts",
+        "blocked_by_dead",
         "behind",
         "watch_misses",
         "t_phase",
@@ -132,7 +133,8 @@ class Module:
         self.rule = -1
         self.acks: set[int] = set()
         self.crashed = False
-        self.aborts = 0  # tries given up in a row since the last counted turn
+        self.aborts = 0  # tries blocked by a dead module since the last counted turn
+        self.blocked_by_dead = False  # whether the last _owners None was a body cut off by the dead
         self.behind: set[int] = set()  # watched because they had done fewer turns (not lost reports)
         self.watch_misses = 0  # watch time-outs in a row of this wait
         self.t_phase = 0.0  # when the current phase began (for the PHASE_TIME stats)
@@ -367,7 +369,7 @@ class Module:
         need = self._owners(k, category_at, id_at, dead)
         if need is None:
             rt.stats["intruders"] += 1
-            self._finish(aborted=True)
+            self._finish(aborted=True, by_dead=self.blocked_by_dead)
             return
         self.rule = k
         self.req += 1
@@ -400,7 +402,8 @@ class Module:
                 if c in dead or not _is_body(category_at(*c)):
                     continue
                 j = id_at(*c)
-                if j is None:
+                if j is None:  # blocked for good if it is docked to a dead one (cut off by it)
+                    self.blocked_by_dead = any((c[0] + fx, c[1] + fy) in dead for fx, fy in FACES)
                     return None
                 need.add(j)
                 self.places[j] = (c[0] + x0, c[1] + y0)
@@ -566,10 +569,10 @@ class Module:
                 if (ax, ay) in ids and category_at(bx, by) == EMPTY:
                     pivot = ids[(ax, ay)]
                     break
-            if pivot is None:
+            if pivot is None:  # for good if the pivot cell holds a dead module (it cannot actuate)
                 rt.stats["no_helper"] += 1
                 self._release_all()
-                self._finish(aborted=True)
+                self._finish(aborted=True, by_dead=(dx, 0) in dead or (0, dy) in dead)
                 return
             self.acks = {pivot}
             req = self.req
@@ -666,15 +669,19 @@ class Module:
         self._finish()
 
     # -- 6. end of turn ---------------------------------------------------------------------
-    def _finish(self, aborted: bool = False) -> None:
-        """End the turn. An aborted try is retried after a back-off, unless it is the
-        ``stuck_after``-th in a row: then it counts as a turn in which the module did nothing
-        (a round-robin turn whose rule did not fire), so its neighbours need not pass it over."""
+    def _finish(self, aborted: bool = False, by_dead: bool = False) -> None:
+        """End the turn. An aborted try is retried after a back-off. A try blocked by a dead
+        module (``by_dead``: its pivot is dead, or a body it must lock is cut off behind a dead
+        one) that is the ``stuck_after``-th such in a row instead counts as a turn in which the
+        module did nothing: the core's reading of a rule whose move cannot be made (a move
+        refused as illegal does nothing), so its neighbours are never passed over. A try given
+        up for any other reason (a lost message, a lock held, an intruder) is only retried: a
+        matched rule is never dropped on a time-out (dropping them split robots under loss)."""
         rt = self.rt
         self._enter(IDLE)
         if aborted:
             rt.stats["aborted_turns"] += 1
-            self.aborts += 1
+            self.aborts += by_dead
             if self.aborts < rt.cfg.stuck_after:
                 rt.next_wake(self, backoff=True)
                 return
