@@ -92,6 +92,10 @@ def summarize(label: str, rounds: int, results: list[dict], seconds: float | Non
         "incomplete": sum(1 for r in results if not r["completed"]),
         "stalled": sum(1 for r in results if r.get("stalled", r["stalled_rounds"] >= 10)),
         "stuck_turns": sum(r.get("stuck_turns", 0) for r in results),
+        "dead_on_top": sum(1 for r in results if r.get("crashed_on_top")),
+        "stalled_dead_on_top": sum(
+            1 for r in results if r.get("crashed_on_top") and r.get("stalled", r["stalled_rounds"] >= 10)
+        ),
         "rejected": sum(r["rejected_moves"] for r in results),
         "lost": sum(r["lost_messages"] for r in results),
         "physical_modules": results[0]["physical_modules"],
@@ -250,7 +254,8 @@ def gap_table(runs: int, pool=None) -> None:
 def print_rows(rows: list[dict]) -> None:
     cols = ["rules", "shape", "runtime", "runs", "rounds", "splits", "splits_95", "velocity"]
     cols += ["messages_per_move", "lock_waits_per_move", "max_components", "cut_by_crash", "held_by_dead"]
-    cols += ["incomplete", "stalled", "stuck_turns", "rejected", "lost", "physical_modules"]
+    cols += ["incomplete", "stalled", "dead_on_top", "stalled_dead_on_top", "stuck_turns", "rejected", "lost"]
+    cols += ["physical_modules"]
     cols += ["sub_moves_per_move", "seconds"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

@@ -329,6 +329,8 @@ class Module:
         if docked:  # modules named by a connector that did not report: lost, dead, or far
             for e in reports.values():
                 sensed = e[3]
+                if docked.isdisjoint(sensed[8:12]):
+                    continue
                 for f in range(4):
                     n = sensed[8 + f]
                     if n in docked and sensed[12 + f] == 1:

@@ -121,6 +121,7 @@ class Runtime:
         self.log: list[tuple[int, int, int, int]] = []
         self.start_x = sum(p[0] for p in self.physics.pos)
         self.crashed: list[int] = []
+        self.crashed_on_top = 0
         self.cut_by_crash = False
         self.splits_held_by_dead = 0
         # sequential schedule: the core's random round-robin order, one module at a time
@@ -195,6 +196,11 @@ class Runtime:
         for i in victims:
             self.silence(i)
         self.crashed = victims
+        # where they died: on the top surface (no body above) the tread's riders must cross them
+        at = self.physics.at
+        self.crashed_on_top = sum(
+            1 for i in victims if (self.physics.pos[i][0], self.physics.pos[i][1] + 1) not in at
+        )
         self.live = [i for i in range(self.n) if i not in set(victims)]
         # a crashed module that was a cut vertex leaves the live modules in pieces at once (held
         # only through the dead body): no protocol can prevent that, so it is counted apart
@@ -258,6 +264,7 @@ class Runtime:
             "lock_waits_per_move": self.stats["lock_waits"] / moves,
             "crashed": len(self.crashed),
             "cut_by_crash": self.cut_by_crash,
+            "crashed_on_top": self.crashed_on_top,
             "splits_held_by_dead": self.splits_held_by_dead,
             "components_with_dead": phys.components(),
             "meta": cfg.meta,
