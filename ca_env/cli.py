@@ -107,6 +107,13 @@ def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
         help="rounds to run (Ctrl-C stops early and reports the rounds done)",
     )
     p.add_argument("--seed", type=_positive("--seed"), default=0)
+    p.add_argument(
+        "--support",
+        default="none",
+        choices=["none", "ground"],
+        help="none: the paper's model (no gravity); ground: refuse a move that would leave no module "
+        "touching the floor or an obstacle (airborne_rounds is counted either way)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object with the metrics")
     p.add_argument("--gif", metavar="PATH", help="write an animation of the run")
     p.add_argument("--gif-frames", type=_positive("--gif-frames"), default=150, help="most frames in the GIF")
@@ -128,6 +135,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.runtime == "messages":
         from ca_env.runtime.cli import simulate_messages
 
+        if args.support != "none":
+            raise CliError(
+                "--support ground is a model option of the core simulator; the message runtime runs the paper's model (--support none)"
+            )
         return simulate_messages(args)
 
     from ca_env.core.limits import MAX_BYTES_ENV
@@ -157,6 +168,7 @@ def _simulate(args: argparse.Namespace) -> int:
         terrain=args.terrain,
         scheduler=args.scheduler,
         seed=args.seed,
+        support=args.support,
     )
     world = sim.world
     interrupted = False
@@ -226,9 +238,10 @@ def _print_summary(sim, args: argparse.Namespace, interrupted: bool) -> None:
             "shape": str(world.shape),
             "terrain": world.terrain.spec,
             "scheduler": args.scheduler,
+            "support": args.support,
             "seed": args.seed,
             **summary.as_dict(),
-            "final_extent": list(sim.extent()),
+            "final_extent": list(summary.final_extent),
         }
         if interrupted:
             out["interrupted"] = True
@@ -236,11 +249,14 @@ def _print_summary(sim, args: argparse.Namespace, interrupted: bool) -> None:
     else:
         split = summary.disconnected_round
         dead = summary.deadlock_round
+        live = summary.livelock_round
         print(
             f"{sim.rules.name} on {world.shape} over {world.terrain.spec} ({args.scheduler}, seed {args.seed}): "
             f"{summary.rounds} rounds{' (interrupted)' if interrupted else ''}, velocity {summary.velocity:.4f}, {summary.moves} moves, "
             f"{'split at round ' + str(split) if split else 'never split'}, "
-            f"{'deadlock at round ' + str(dead) if dead else 'no deadlock'}"
+            f"{'deadlock at round ' + str(dead) if dead else 'no deadlock'}, "
+            f"{'livelock at round ' + str(live) if live else 'no livelock'}, "
+            f"{summary.airborne_rounds} airborne rounds"
         )
     if args.ascii:
         print(render_ascii(world.pos[0], world.state[0], world.terrain))

@@ -47,6 +47,8 @@ STEP: dict[int, tuple[int, int]] = {
     8: (-1, 1),
 }
 SCHEDULERS = ("round-robin", "async", "sync")
+#: rounds without a move, while states change, that make a livelock (docs/model: livelock)
+LIVELOCK_ROUNDS = 50
 
 
 def legal(category_at: Callable[[int, int], int], d: int) -> bool:
@@ -154,6 +156,15 @@ class ReferenceWorld:
     def components(self) -> list[int]:
         return flood_components(self.positions)
 
+    def touches_terrain(self, p: Pos) -> bool:
+        """A module at p touches the terrain: a face neighbour in its layer is floor or obstacle
+        (terrain is the same in every layer, so a neighbour in z never is)."""
+        x, y, _ = p
+        return any(self.terrain.is_obstacle(x + dx, y + dy) for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+
+    def touching(self) -> int:
+        return sum(self.touches_terrain(p) for p in self.positions)
+
 
 class ReferenceSim:
     """One world driven by a rule set, move by move, with the same bookkeeping as the Simulator."""
@@ -166,8 +177,11 @@ class ReferenceSim:
         scheduler: str = "round-robin",
         seed: int = 0,
         world_index: int = 0,
+        support: str = "none",
     ) -> None:
         self.rules = rules if isinstance(rules, RuleSet) else load_rules(rules)
+        assert support in ("none", "ground")
+        self.support = support
         if scheduler not in SCHEDULERS:
             raise ValueError(f"unknown scheduler {scheduler!r}")
         self.scheduler = scheduler
@@ -191,6 +205,12 @@ class ReferenceSim:
         self.splits = 0
         self.components = 1
         self.largest = self.n
+        self.airborne_rounds = 0
+        self.first_airborne_round: int | None = None
+        self.refused = 0
+        self.last_move_round = 0
+        self.last_change_round = 0
+        self.livelock_round: int | None = None
         #: (round, step in round, module, rule index -- or the direction, for sync)
         self.log: list[tuple[int, int, int, int]] = []
 
@@ -198,25 +218,42 @@ class ReferenceSim:
     def first_rule(self, module: int) -> int:
         return self.rules.first_match(self.world.around(module))
 
-    def _act(self, module: int, d: int, new_state: int) -> None:
-        """Apply a move and/or a state change and count them."""
+    def refuses(self, module: int, d: int) -> bool:
+        """Under support "ground": the move would leave no module touching the terrain."""
+        if self.support != "ground" or d == 0:
+            return False
+        x, y, z = self.world.positions[module]
+        dx, dy = STEP[d]
+        others = self.world.touching() - self.world.touches_terrain((x, y, z))
+        return others + self.world.touches_terrain((x + dx, y + dy, z)) == 0
+
+    def _act(self, module: int, d: int, new_state: int) -> bool:
+        """Apply a move and/or a state change and count them; False (nothing done) when the
+        support rule refuses the move."""
+        if self.refuses(module, d):
+            self.refused += 1
+            return False
         if new_state >= 0:
             self.world.states[module] = new_state
         if d != 0:
             assert self.world.is_legal(module, d), f"rule proposes an illegal move {d} for {module}"
             self.world.move(module, d)
             self.moves += 1
+            self.last_move_round = self.rounds + 1
             if STEP[d][0] < 0:
                 self.westward += 1
         elif new_state >= 0:
             self.state_changes += 1
+            self.last_change_round = self.rounds + 1
+        return True
 
     def _turn(self, rnd: int, step: int, module: int) -> bool:
         k = self.first_rule(module)
         if k < 0:
             return False
         rule = self.rules.rules[k]
-        self._act(module, rule.move, rule.set_state)
+        if not self._act(module, rule.move, rule.set_state):
+            return False
         self.rule_counts[k] += 1
         self.log.append((rnd, step, module, k))
         if self.scheduler == "async" and rule.move != 0:
@@ -266,12 +303,26 @@ class ReferenceSim:
                     d = 0
                     if new_state < 0:
                         continue
-                self._act(module, d, new_state)
+                if not self._act(module, d, new_state):
+                    if new_state < 0:
+                        continue
+                    d = 0
+                    self._act(module, d, new_state)
                 self.log.append((rnd, step, module, d))
             deadlocked = not decisions
         self.rounds = rnd
         if deadlocked and self.deadlock_round is None:
             self.deadlock_round = rnd
+        if self.world.touching() == 0:
+            self.airborne_rounds += 1
+            if self.first_airborne_round is None:
+                self.first_airborne_round = rnd
+        if (
+            self.livelock_round is None
+            and self.last_change_round == rnd
+            and rnd - self.last_move_round >= LIVELOCK_ROUNDS
+        ):
+            self.livelock_round = rnd
         if len(self._check_connectivity(rnd)) == 1:
             self.connected_rounds += 1
 
@@ -303,6 +354,16 @@ class ReferenceSim:
             largest_component=self.largest,
             connected_rounds=self.connected_rounds,
             splits=self.splits,
+            airborne_rounds=self.airborne_rounds,
+            first_airborne_round=self.first_airborne_round,
+            livelock_round=self.livelock_round,
+            refused_moves=self.refused,
+            final_min_y=min(p[1] for p in self.world.positions),
+            final_min_x=min(p[0] for p in self.world.positions),
+            final_extent=(
+                max(p[0] for p in self.world.positions) - min(p[0] for p in self.world.positions) + 1,
+                max(p[1] for p in self.world.positions) - min(p[1] for p in self.world.positions) + 1,
+            ),
         )
 
 

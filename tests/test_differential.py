@@ -7,6 +7,8 @@ terrain, robot size (layers too), scheduler and batch world.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -19,7 +21,16 @@ RULE_SETS = available_rule_sets()
 SCHEDULERS = ["round-robin", "async", "sync"]
 
 
-def run_both(rules: str, shape: str, terrain: str, scheduler: str, seed: int, batch: int, chunks: list[int]):
+def run_both(
+    rules: str,
+    shape: str,
+    terrain: str,
+    scheduler: str,
+    seed: int,
+    batch: int,
+    chunks: list[int],
+    support: str = "none",
+):
     """Run the fast core in the given chunks of rounds and the reference for the total."""
     sim = Simulator(
         load_rules(rules),
@@ -29,13 +40,14 @@ def run_both(rules: str, shape: str, terrain: str, scheduler: str, seed: int, ba
         scheduler=scheduler,
         seed=seed,
         log_capacity=200_000,
+        support=support,
     )
     for rounds in chunks:
         sim.run(rounds)
     sim.world.check_invariants()
     refs = []
     for b in range(batch):
-        ref = ReferenceSim(sim.rules, shape, terrain, scheduler, seed=seed, world_index=b)
+        ref = ReferenceSim(sim.rules, shape, terrain, scheduler, seed=seed, world_index=b, support=support)
         ref.run(sum(chunks))
         assert_same_run(sim, b, ref)
         refs.append(ref)
@@ -55,7 +67,28 @@ def test_random_configurations_match_reference(data: st.DataObject) -> None:
     seed = data.draw(st.integers(0, 2**31), label="seed")
     batch = data.draw(st.integers(1, 3), label="batch")
     chunks = data.draw(st.lists(st.integers(0, 80), min_size=1, max_size=3), label="chunks")
-    run_both(rules, shape, terrain, scheduler, seed, batch, chunks)
+    support = data.draw(st.sampled_from(["none", "ground"]), label="support")
+    run_both(rules, shape, terrain, scheduler, seed, batch, chunks, support)
+
+
+FLYER = Path(__file__).parent / "data" / "adversarial" / "flyer.rules"
+
+
+@pytest.mark.parametrize("scheduler", SCHEDULERS)
+def test_support_ground_refuses_like_reference(scheduler: str) -> None:
+    """The flying 8-rule set (its south-west rules never fire) leaves the ground after a bump:
+    under support "ground" the core refuses the same moves as the reference, and under "none"
+    both count the same airborne rounds."""
+    terrain = "bumps:x=8,h=2,w=1,gap=5,n=1"
+    _, refs = run_both(
+        str(FLYER), "4x3", terrain, scheduler, seed=2, batch=2, chunks=[150, 150], support="ground"
+    )
+    if scheduler == "round-robin":
+        assert sum(r.refused for r in refs) > 0, "no refused move: the support rule went untested"
+    assert all(r.airborne_rounds == 0 for r in refs)
+    _, refs = run_both(str(FLYER), "4x3", terrain, scheduler, seed=2, batch=2, chunks=[300], support="none")
+    if scheduler == "round-robin":
+        assert all(r.airborne_rounds > 0 for r in refs), "the flyer stayed on the ground"
 
 
 @pytest.mark.parametrize("scheduler", SCHEDULERS)

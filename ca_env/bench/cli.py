@@ -12,7 +12,7 @@ from pathlib import Path
 
 #: the suite every subcommand uses unless told otherwise (``ca_env.bench.suite.DEFAULT_SUITE``;
 #: repeated here so that ``ca-env --help`` does not load numba)
-DEFAULT_SUITE = "v1"
+DEFAULT_SUITE = "v2"
 
 
 class CliError(ValueError):

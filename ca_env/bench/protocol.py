@@ -203,6 +203,11 @@ def evaluate_seeds(
         return _trace(runner, "policy-runner", task, snapshot_every)
 
 
+def _first(value: Any) -> int | None:
+    """A stats "first round" column: None when it never happened (-1)."""
+    return None if value < 0 else int(value)
+
+
 def _evaluate(policy: Policy, task: Task, seed: int, snapshot_every: int) -> Evaluation:
     driver, evaluator = _make_driver(policy, task, seed)
     return _trace(driver, evaluator, task, snapshot_every)[0]
@@ -214,10 +219,11 @@ def _trace(driver: Any, evaluator: str, task: Task, snapshot_every: int) -> list
     rounds = task.rounds
     n, batch = world.modules, world.batch
     centroid = np.empty((batch, rounds), dtype=np.float64)
-    min_x = np.empty((batch, rounds), dtype=np.int64)
-    comps = np.empty((batch, rounds), dtype=np.int64)
-    largest = np.empty((batch, rounds), dtype=np.int64)
+    #: per round: westmost x, eastmost x, lowest y, highest y, pieces, largest piece (stats columns)
+    columns = (K.S_MIN_X, K.S_MAX_X, K.S_MIN_Y, K.S_MAX_Y, K.S_COMPONENTS, K.S_LARGEST)
+    per_round = np.empty((len(columns), batch, rounds), dtype=np.int64)
     start = world.start_sum_x / n
+    start_min_x = int(world.pos[0, :, 0].min())
     snapshots: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in range(batch)]
 
     def snap() -> None:
@@ -231,15 +237,14 @@ def _trace(driver: Any, evaluator: str, task: Task, snapshot_every: int) -> list
         world = driver.world  # a runner may replace arrays when the window grows
         stats = world.stats
         centroid[:, r] = stats[:, K.S_SUM_X] / n
-        min_x[:, r] = world.pos[:, :, 0].min(axis=1)
-        comps[:, r] = stats[:, K.S_COMPONENTS]
-        largest[:, r] = stats[:, K.S_LARGEST]
+        per_round[:, :, r] = stats[:, columns].T
         if snapshot_every > 0 and ((r + 1) % snapshot_every == 0 or r + 1 == rounds):
             snap()
+    min_x, max_x, min_y, max_y, comps, largest = per_round
+    shape = world.shape
     out = []
     for b in range(batch):
         stats = world.stats[b]
-        deadlock = int(stats[K.S_DEADLOCK])
         trace = Trace(
             start_centroid_x=float(start[b]),
             centroid_x=centroid[b],
@@ -247,8 +252,16 @@ def _trace(driver: Any, evaluator: str, task: Task, snapshot_every: int) -> list
             components=comps[b],
             largest=largest[b],
             modules=n,
-            deadlock_round=None if deadlock < 0 else deadlock,
+            deadlock_round=_first(stats[K.S_DEADLOCK]),
             moves=int(stats[K.S_MOVES]),
+            max_x=max_x[b],
+            min_y=min_y[b],
+            max_y=max_y[b],
+            start_min_x=start_min_x,
+            shape=(shape.width, shape.height, shape.depth),
+            airborne_rounds=int(stats[K.S_AIRBORNE_ROUNDS]),
+            first_airborne_round=_first(stats[K.S_FIRST_AIRBORNE]),
+            livelock_round=_first(stats[K.S_LIVELOCK]),
         )
         out.append(Evaluation(measure(trace, task.pass_x), evaluator, snapshots[b], world.terrain))
     return out

@@ -19,7 +19,8 @@ import numpy as np
 
 from ca_env.bench import scoring
 from ca_env.bench.identity import PolicyIdentity, identity_or_fallback
-from ca_env.bench.suite import Suite, Task
+from ca_env.bench.lineage import lineage_of
+from ca_env.bench.suite import FAMILIES, SPLITS, Suite, Task
 
 PLOT_IQM = "iqm.png"
 PLOT_VELOCITY = "velocity_vs_size.png"
@@ -74,6 +75,11 @@ class TaskResult:
     splits: float
     largest_final: float
     deadlocks: int  # seeds that deadlocked
+    livelocks: int = 0  # seeds that livelocked
+    airborne: int = 0  # seeds with a round that ended airborne
+    failed: int = 0  # v2: seeds that failed (split or airborne)
+    compactness: float | None = None  # mean final bounding-box volume / modules
+    final_extent: tuple[float, float] | None = None  # mean final (width, height)
 
 
 @dataclass
@@ -94,6 +100,16 @@ class PolicyResult:
     runners_disagree: list[str] = field(default_factory=list)  # "task/seed" where they differ
     p_improve_next: tuple[float, float, float] | None = None  # P(this > next ranked), ci
     cell_wall_s: float = float("nan")  # median wall time of a cell (as stored; machine-dependent)
+    # v2 (suites with splits): the headline is over the test split
+    statistic: str = "iqm"  # what score is 100 x: "iqm" (v0, v1) or "mean" (v2)
+    splits: dict[str, dict[str, Any]] = field(default_factory=dict)  # split -> score, ci95, iqm, runs
+    families: dict[str, dict[str, Any]] = field(default_factory=dict)  # family -> score, ci95, runs
+    failure_rate: float = float("nan")  # share of test runs that failed
+    split_runs: int = 0  # test runs with a split
+    airborne_runs: int = 0  # test runs with a round that ended airborne
+    deadlock_runs: int = 0
+    livelock_runs: int = 0
+    lineage: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -106,7 +122,27 @@ class Board:
     dates: tuple[str, str] | None
 
     def as_json(self) -> dict[str, Any]:
-        return {
+        v2 = self.suite.has_splits
+        if v2:
+            statistics = {
+                "score": f"{scoring.NORMALISER:g} x mean of normalised run scores over the test split "
+                "(every run counts: a failed run scores "
+                f"{scoring.FAIL_SCORE / scoring.NORMALISER:g})",
+                "iqm": "interquartile mean of the same runs (secondary)",
+                "ci95": f"95% stratified bootstrap percentile interval, {scoring.BOOTSTRAP_REPS} "
+                f"resamples, seed {scoring.BOOTSTRAP_SEED}",
+                "failure": "a run fails when the robot splits or a round ends with no module touching the terrain",
+                "families": "score over the test split's tasks of each family",
+            }
+        else:
+            statistics = {
+                "score": f"{scoring.NORMALISER:g} x iqm",
+                "iqm": "interquartile mean of normalised run scores (cell score / "
+                f"{scoring.NORMALISER:g}), all runs of all tasks",
+                "ci95": f"95% stratified bootstrap percentile interval, {scoring.BOOTSTRAP_REPS} "
+                f"resamples, seed {scoring.BOOTSTRAP_SEED}",
+            }
+        out: dict[str, Any] = {
             "suite": self.suite.version,
             "suite_hash": self.suite.hash,
             "rows": self.rows,
@@ -114,34 +150,50 @@ class Board:
             "hardware": self.hardware,
             "dates": list(self.dates) if self.dates else None,
             "tasks": [t.name for t in self.suite.tasks],
-            "statistics": {
-                "score": f"{scoring.NORMALISER:g} x iqm",
-                "iqm": "interquartile mean of normalised run scores (cell score / "
-                f"{scoring.NORMALISER:g}), all runs of all tasks",
-                "ci95": f"95% stratified bootstrap percentile interval, {scoring.BOOTSTRAP_REPS} "
-                f"resamples, seed {scoring.BOOTSTRAP_SEED}",
-            },
-            "ranking": [
-                {
-                    "rank": i + 1,
-                    "policy": p.policy,
-                    "key": p.key,
-                    "runners": p.runners,
-                    "score": p.score,
-                    "ci95": list(p.ci95),
-                    "iqm": p.iqm,
-                    "mean": p.mean,
-                    "runs": p.runs,
-                    "complete": p.complete,
-                    "evaluators": list(p.evaluators),
-                    "runners_agree": p.runners_agree,
-                    "runners_compared": p.runners_compared,
-                    "p_improve_next": list(p.p_improve_next) if p.p_improve_next else None,
-                    "tasks": {name: {**tr.__dict__, "ci95": list(tr.ci95)} for name, tr in p.tasks.items()},
-                }
-                for i, p in enumerate(self.policies)
-            ],
+            "statistics": statistics,
+            "ranking": [],
         }
+        if v2:
+            out["splits"] = {split: [t.name for t in self.suite.split(split)] for split in SPLITS}
+            out["families"] = {f: [t.name for t in self.suite.tasks if t.family == f] for f in FAMILIES}
+        for i, p in enumerate(self.policies):
+            entry: dict[str, Any] = {
+                "rank": i + 1,
+                "policy": p.policy,
+                "key": p.key,
+                "runners": p.runners,
+                "score": p.score,
+                "ci95": list(p.ci95),
+                "iqm": p.iqm,
+                "mean": p.mean,
+                "runs": p.runs,
+                "complete": p.complete,
+                "evaluators": list(p.evaluators),
+                "runners_agree": p.runners_agree,
+                "runners_compared": p.runners_compared,
+                "p_improve_next": list(p.p_improve_next) if p.p_improve_next else None,
+                "lineage": p.lineage,
+                "tasks": {
+                    name: {
+                        **tr.__dict__,
+                        "ci95": list(tr.ci95),
+                        "final_extent": list(tr.final_extent) if tr.final_extent else None,
+                    }
+                    for name, tr in p.tasks.items()
+                },
+            }
+            if v2:
+                entry.update(
+                    failure_rate=p.failure_rate,
+                    split_runs=p.split_runs,
+                    airborne_runs=p.airborne_runs,
+                    deadlock_runs=p.deadlock_runs,
+                    livelock_runs=p.livelock_runs,
+                    families=p.families,
+                    splits=p.splits,
+                )
+            out["ranking"].append(entry)
+        return out
 
 
 def _mean(values: list[float]) -> float:
@@ -149,16 +201,13 @@ def _mean(values: list[float]) -> float:
 
 
 def _row_score(task: Task, r: dict[str, Any]) -> float:
-    return scoring.cell_score(
-        r["velocity"],
-        task.v_ref,
-        r["rounds"],
-        r["connected_share"],
-        r["largest_final"],
-        r["splits"],
-        task.pass_x is not None,
-        r["pass_round"],
-    )
+    """A stored run's score under its suite's law (v2 for suites with splits)."""
+    return scoring.run_score(r, task)
+
+
+def _optional_mean(values: list[Any]) -> float | None:
+    known = [v for v in values if v is not None]
+    return _mean(known) if known else None
 
 
 def _merge_runners(
@@ -215,6 +264,7 @@ def build_board(suite: Suite, rows: list[dict[str, Any]]) -> Board:
         for (task_name, _seed), r in sorted(cells.items()):
             by_task[task_name].append(r)
         runs_per_task = []
+        rows_of_task: dict[str, list[dict[str, Any]]] = {}
         for t in suite.tasks:
             cell_rows = by_task.get(t.name)
             if not cell_rows:
@@ -246,11 +296,28 @@ def build_board(suite: Suite, rows: list[dict[str, Any]]) -> Board:
                 splits=_mean([r["splits"] for r in cell_rows]),
                 largest_final=_mean([r["largest_final"] for r in cell_rows]),
                 deadlocks=sum(r["deadlock_round"] is not None for r in cell_rows),
+                livelocks=sum(r.get("livelock_round") is not None for r in cell_rows),
+                airborne=sum((r.get("airborne_rounds") or 0) > 0 for r in cell_rows),
+                failed=sum(scoring.failed(r) for r in cell_rows),
+                compactness=_optional_mean([r.get("compactness") for r in cell_rows]),
+                final_extent=(
+                    (
+                        _mean([r["final_width"] for r in cell_rows]),
+                        _mean([r["final_height"] for r in cell_rows]),
+                    )
+                    if all(r.get("final_width") is not None for r in cell_rows)
+                    else None
+                ),
             )
             runs_per_task.append(scores / scoring.NORMALISER)
-        p.iqm, (lo, hi) = scoring.interval_estimate(runs_per_task, "iqm")
-        p.score = scoring.NORMALISER * p.iqm
-        p.ci95 = (scoring.NORMALISER * lo, scoring.NORMALISER * hi)
+            rows_of_task[t.name] = cell_rows
+        if suite.has_splits:
+            _aggregate_v2(p, suite, rows_of_task)
+        else:
+            p.iqm, (lo, hi) = scoring.interval_estimate(runs_per_task, "iqm")
+            p.score = scoring.NORMALISER * p.iqm
+            p.ci95 = (scoring.NORMALISER * lo, scoring.NORMALISER * hi)
+        p.lineage = lineage_of(next(iter(specs)))
         p.mean = _mean([tr.mean for tr in p.tasks.values()])
         p.runs = sum(len(r) for r in runs_per_task)
         p.cell_wall_s = float(np.median([r["wall_s"] for r in cells.values()]))
@@ -274,10 +341,59 @@ def build_board(suite: Suite, rows: list[dict[str, Any]]) -> Board:
     )
 
 
+def headline_tasks(suite: Suite) -> tuple[Task, ...]:
+    """The tasks the ranking score is computed on: the test split (v2), else every task."""
+    return suite.split("test") if suite.has_splits else suite.tasks
+
+
+def _aggregate_v2(p: PolicyResult, suite: Suite, rows_of_task: dict[str, list[dict[str, Any]]]) -> None:
+    """The v2 statistics of one policy: 100 x the mean (nothing trimmed) of its normalised run
+    scores over the test split with a stratified bootstrap interval, the same over the train
+    split, per family (test split), the IQM beside it, and the failure counts (test split)."""
+    p.statistic = "mean"
+
+    def runs(tasks: Any) -> list[np.ndarray]:
+        return [
+            np.array([s["score"] for s in p.tasks[t.name].per_seed]) / scoring.NORMALISER
+            for t in tasks
+            if t.name in p.tasks
+        ]
+
+    def estimate(tasks: Any) -> dict[str, Any]:
+        r = runs(tasks)
+        if not r:
+            return {"score": None, "ci95": [None, None], "iqm": None, "runs": 0}
+        mean, (lo, hi) = scoring.interval_estimate(r, "mean")
+        return {
+            "score": scoring.NORMALISER * mean,
+            "ci95": [scoring.NORMALISER * lo, scoring.NORMALISER * hi],
+            "iqm": scoring.NORMALISER * scoring.iqm(np.concatenate(r)),
+            "runs": int(sum(len(x) for x in r)),
+        }
+
+    for split in SPLITS:
+        p.splits[split] = estimate(suite.split(split))
+    test = suite.split("test")
+    head = p.splits["test"]
+    if head["runs"]:
+        p.score, p.ci95, p.iqm = head["score"], tuple(head["ci95"]), head["iqm"] / scoring.NORMALISER
+    for family in FAMILIES:
+        tasks = [t for t in test if t.family == family and t.name in p.tasks]
+        if tasks:
+            est = estimate(tasks)
+            p.families[family] = {"score": est["score"], "ci95": est["ci95"], "runs": est["runs"]}
+    rows = [r for t in test for r in rows_of_task.get(t.name, [])]
+    p.split_runs = sum(r["splits"] > 0 for r in rows)
+    p.airborne_runs = sum((r.get("airborne_rounds") or 0) > 0 for r in rows)
+    p.deadlock_runs = sum(r["deadlock_round"] is not None for r in rows)
+    p.livelock_runs = sum(r.get("livelock_round") is not None for r in rows)
+    p.failure_rate = sum(scoring.failed(r) for r in rows) / len(rows) if rows else float("nan")
+
+
 def _matrix(suite: Suite, p: PolicyResult) -> np.ndarray:
-    """(seeds, tasks) normalised scores of a complete policy, seeds in suite order."""
+    """(seeds, tasks) normalised scores of a complete policy over the headline tasks."""
     return np.array(
-        [[s["score"] / scoring.NORMALISER for s in p.tasks[t.name].per_seed] for t in suite.tasks]
+        [[s["score"] / scoring.NORMALISER for s in p.tasks[t.name].per_seed] for t in headline_tasks(suite)]
     ).T
 
 
@@ -327,9 +443,86 @@ def _columns(rows: list[list[str]], left: tuple[int, ...]) -> list[str]:
     ]
 
 
+def _pct(x: float) -> str:
+    return "-" if math.isnan(x) else f"{x:.1%}"
+
+
+def _lineage_text(p: PolicyResult) -> str:
+    kind = p.lineage.get("kind", "unknown")
+    seeded = p.lineage.get("seeded_from") or []
+    return kind + (f" ({', '.join(Path(s).stem for s in seeded)})" if seeded else "")
+
+
+#: the ranking's columns under the v2 law
+V2_HEADER = [
+    "#", "policy", "score", "95% CI", "IQM", "train", "failed", "split", "airborne", "deadlock",
+    "livelock", "runs", "P(>next)", "lineage",
+]  # fmt: skip
+
+
+def _v2_row(board: Board, i: int, p: PolicyResult) -> list[str]:
+    """One policy's ranking row under the v2 law (test split; failure counts of its runs)."""
+    return [
+        _rank(i, p),
+        p.policy,
+        _fmt(p.score),
+        _ci(p.ci95),
+        _fmt(p.splits["test"]["iqm"]),
+        _fmt(p.splits["train"]["score"]),
+        _pct(p.failure_rate),
+        str(p.split_runs),
+        str(p.airborne_runs),
+        str(p.deadlock_runs),
+        str(p.livelock_runs),
+        _coverage(board, p),
+        _p_next(p),
+        _lineage_text(p),
+    ]
+
+
+def _family_rows(board: Board) -> list[list[str]]:
+    """family x policy: the score over the test split's tasks of each family, with its interval."""
+    rows = [["family", *[p.policy for p in board.policies]]]
+    for family in FAMILIES:
+        if not any(family in p.families for p in board.policies):
+            continue
+        rows.append(
+            [family]
+            + [
+                f"{_fmt(p.families[family]['score'])} {_ci(tuple(p.families[family]['ci95']), 0)}"
+                if family in p.families
+                else "-"
+                for p in board.policies
+            ]
+        )
+    return rows
+
+
 def format_table(board: Board) -> str:
     """The ranked table as plain text (``ca-env bench show``): the ranking, then task x policy."""
     suite = board.suite
+    if suite.has_splits:
+        out = [
+            f"suite {suite.version} (hash {suite.hash}), {board.rows} rows; score = 100 x mean of normalised "
+            f"run scores over the test split ({len(suite.split('test'))} tasks; a failed run, split or "
+            f"airborne, scores {scoring.FAIL_SCORE:g}), 95% stratified bootstrap CI; train = the same "
+            "over the train split; failed/split/airborne/deadlock/livelock: test runs; (n) = incomplete"
+        ]
+        out += _columns(
+            [V2_HEADER] + [_v2_row(board, i, p) for i, p in enumerate(board.policies)], left=(1, 13)
+        )
+        out += ["", "score per family (test split):"]
+        out += _columns(_family_rows(board), left=(0,))
+        out += ["", "mean score per task over its seeds (95% CI in `--json` and LEADERBOARD.md):"]
+        names = [p.policy for p in board.policies]
+        rows = [["task", "split", *names]]
+        for t in suite.tasks:
+            rows.append(
+                [t.name, t.split]
+                + [_fmt(p.tasks[t.name].mean) if t.name in p.tasks else "-" for p in board.policies]
+            )
+        out += _columns(rows, left=(0, 1))
+        return "\n".join(out)
     out = [
         f"suite {suite.version} (hash {suite.hash}), {board.rows} rows; score = 100 x IQM of normalised "
         "run scores, 95% stratified bootstrap CI; P(>next) = probability of improvement over the next "
@@ -360,6 +553,30 @@ def format_table(board: Board) -> str:
         )
     out += _columns(rows, left=(0,))
     return "\n".join(out)
+
+
+def _formula_v2_md() -> str:
+    return (
+        "```\n"
+        "failed   = the robot ever split, or a round ended with no module touching the terrain\n"
+        "v_ref    = 1 / (3 h + 1),  h = min(H, mean bounding-box height over the rounds)\n"
+        "progress = max(westmost module's displacement / rounds / v_ref, -1)\n"
+        "         + pass_score on obstacle tasks (1 - (pass_round - 1) / rounds if the whole robot passed)\n"
+        f"score    = {scoring.FAIL_SCORE:g} if failed, else 100 * progress\n"
+        f"           (a shape task: at most 0 unless back to W-2..W+2 x H-1..H+1 within {scoring.SHAPE_ROUNDS} rounds of passing)\n"
+        "```\n"
+        "The westmost module measures the whole robot (stretching earns nothing); the reference is the "
+        "caterpillar of the robot's own height (flattening earns nothing); a failed run scores below "
+        "`stay` (0) and below every run that did not fail, whatever it gained; a deadlock or livelock "
+        "is not a failure (the robot just stops gaining). No cap.\n\n"
+        "**Ranking**: `score` = 100 x the *mean* of the normalised run scores (score / 100) over every "
+        "seed of every task of the **test** split (held out: no shipped policy was tuned on it); "
+        "nothing is trimmed, so every failed run counts. `95% CI`: stratified bootstrap percentile "
+        f"interval ({scoring.BOOTSTRAP_REPS} resamples of the seeds within each task, fixed seed). `IQM`: "
+        "the interquartile mean of the same runs; `train`: the score over the train split (the tasks "
+        "searches and learners may use). `P(>next)`: probability that a test run of this policy beats "
+        "one of the next-ranked policy on the same task (Mann-Whitney; ties 1/2)."
+    )
 
 
 def _formula_md() -> str:
@@ -399,14 +616,32 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
         "",
         "## Ranking",
         "",
-        "| # | policy | score | 95% CI | mean | runs | P(>next) | runners |",
-        "|---|---|---:|---|---:|---:|---|---|",
     ]
-    for i, p in enumerate(board.policies):
-        lines.append(
-            f"| {_rank(i, p)} | {p.policy} | {_fmt(p.score)} | {_ci(p.ci95)} | {_fmt(p.mean)} | "
-            f"{_coverage(board, p)} | {_p_next(p)} | {_runners(p)} |"
-        )
+    if suite.has_splits:
+        lines += [
+            "| " + " | ".join(V2_HEADER) + " |",
+            "|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|---|",
+        ]
+        lines += ["| " + " | ".join(_v2_row(board, i, p)) + " |" for i, p in enumerate(board.policies)]
+        fam = _family_rows(board)
+        lines += [
+            "",
+            "Score per family (test split), 95% CI:",
+            "",
+            "| " + " | ".join(fam[0]) + " |",
+            "|---|" + "---:|" * (len(fam[0]) - 1),
+            *["| " + " | ".join(r) + " |" for r in fam[1:]],
+        ]
+    else:
+        lines += [
+            "| # | policy | score | 95% CI | mean | runs | P(>next) | runners |",
+            "|---|---|---:|---|---:|---:|---|---|",
+        ]
+        for i, p in enumerate(board.policies):
+            lines.append(
+                f"| {_rank(i, p)} | {p.policy} | {_fmt(p.score)} | {_ci(p.ci95)} | {_fmt(p.mean)} | "
+                f"{_coverage(board, p)} | {_p_next(p)} | {_runners(p)} |"
+            )
     lines += [
         "",
         "(n): not every cell of the suite stored for that policy (a budget, see below); its score is "
@@ -415,7 +650,7 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
     ]
     lines += _budget_md(board)
     lines += [f"![IQM with 95% CI]({PLOT_IQM})", "", f"![performance profiles]({PLOT_PROFILES})", ""]
-    lines += ["## Score", "", _formula_md(), ""]
+    lines += ["## Score", "", _formula_v2_md() if suite.has_splits else _formula_md(), ""]
     lines += [
         "## Mean score per task (95% CI)",
         "",
@@ -440,15 +675,15 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
     lines += [
         "## Tasks",
         "",
-        "| task | env id | robot | terrain | rounds | seeds | passed at x >= | top three |",
-        "|---|---|---|---|---:|---|---:|---|",
+        "| task | split | family | env id | robot | terrain | rounds | seeds | passed at x >= | top three |",
+        "|---|---|---|---|---|---|---:|---|---:|---|",
     ]
     top = top_policies(board)
     for t in suite.tasks:
         gif = f" ([gif]({gifs[t.name]}))" if t.name in gifs else ""
         seeds = f"{t.seeds[0]}-{t.seeds[-1]}" if len(t.seeds) > 3 else ",".join(map(str, t.seeds))
         lines.append(
-            f"| {t.name} | `{t.env_id}` | {t.shape} | `{t.terrain_spec}` | {t.rounds} | "
+            f"| {t.name} | {t.split or '-'} | {t.family or '-'} | `{t.env_id}` | {t.shape} | `{t.terrain_spec}` | {t.rounds} | "
             f"{seeds} | {t.pass_x if t.pass_x is not None else '-'} | "
             f"{', '.join(top.get(t.name, [])) or '-'}{gif} |"
         )
@@ -459,10 +694,14 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
         "velocity: cells east per round; passed: share of seeds whose whole robot passed the obstacle "
         "(mean round when it did); success: share of seeds whole and past the obstacle (flat: at least "
         "half the caterpillar's speed); connected: share of rounds in one piece; splits: mean per run; "
-        "largest: largest piece at the end, share of modules; deadlocks: seeds that deadlocked.",
+        "largest: largest piece at the end, share of modules; deadlocks / livelocks: seeds that "
+        "deadlocked / livelocked; airborne: seeds with a round that ended with no module touching the "
+        "terrain; extent: mean final bounding box (width x height); compact: mean final bounding-box "
+        "volume / modules (1 = solid).",
         "",
-        "| task | policy | mean | 95% CI | velocity | passed | success | connected | splits | largest | deadlocks |",
-        "|---|---|---:|---|---:|---|---:|---:|---:|---:|---:|",
+        "| task | policy | mean | 95% CI | velocity | passed | success | connected | splits | largest | deadlocks "
+        "| livelocks | airborne | extent | compact |",
+        "|---|---|---:|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---|---:|",
     ]
     for t in suite.tasks:
         for p in board.policies:
@@ -475,7 +714,9 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
             lines.append(
                 f"| {t.name} | {p.policy} | {_fmt(tr.mean)} | {_ci(tr.ci95)} | {tr.velocity:.4f} | {passed} | "
                 f"{tr.success_share:.0%} | {tr.connected_share:.3f} | {tr.splits:.1f} | {tr.largest_final:.2f} | "
-                f"{tr.deadlocks}/{tr.seeds} |"
+                f"{tr.deadlocks}/{tr.seeds} | {tr.livelocks}/{tr.seeds} | {tr.airborne}/{tr.seeds} | "
+                + (f"{tr.final_extent[0]:.1f} x {tr.final_extent[1]:.1f}" if tr.final_extent else "-")
+                + f" | {_fmt(tr.compactness, 2)} |"
             )
     lines += ["", f"![learning curves]({PLOT_CURVES})", ""]
     lines += [
@@ -675,14 +916,15 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
         plt.close(fig)
         files.append(out / name)
 
-    # 1. IQM with 95% CI per policy (complete ones solid, budgets hollow)
+    # 1. the ranking score with its 95% CI per policy (complete ones solid, budgets hollow)
     fig, ax = plt.subplots(figsize=(7, 0.45 * len(policies) + 1.2), dpi=90)
     for i, p in enumerate(policies):
         y = len(policies) - 1 - i
+        centre = p.score / scoring.NORMALISER
         ax.errorbar(
-            p.iqm,
+            centre,
             y,
-            xerr=[[p.iqm - p.ci95[0] / scoring.NORMALISER], [p.ci95[1] / scoring.NORMALISER - p.iqm]],
+            xerr=[[centre - p.ci95[0] / scoring.NORMALISER], [p.ci95[1] / scoring.NORMALISER - centre]],
             fmt="o" if p.complete else "o",
             mfc=colors[p.policy] if p.complete else "white",
             color=colors[p.policy],
@@ -692,8 +934,14 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
     ax.set_yticklabels([_short(p.policy) + ("" if p.complete else " (budget)") for p in reversed(policies)])
     ax.axvline(0, color="black", linewidth=0.6)
     ax.axvline(1, color="grey", linewidth=0.6, linestyle=":")
-    ax.set_xlabel("IQM of normalised run scores (1 = caterpillar speed, whole), 95% CI")
-    ax.set_title(f"Suite {suite.version}: interquartile mean per policy")
+    if suite.has_splits:
+        ax.set_xlabel(
+            "mean normalised run score, test split (1 = caterpillar speed; failed run = -2), 95% CI"
+        )
+        ax.set_title(f"Suite {suite.version}: ranking score per policy (held-out tasks)")
+    else:
+        ax.set_xlabel("IQM of normalised run scores (1 = caterpillar speed, whole), 95% CI")
+        ax.set_title(f"Suite {suite.version}: interquartile mean per policy")
     save(fig, PLOT_IQM)
 
     # 2. performance profiles: share of runs above tau
@@ -1027,6 +1275,10 @@ def write_report(
 #: the README blocks generated from leaderboard.json: name -> what they show
 DOC_BLOCKS = ("ranking", "learned")
 _LEARNED_TASKS = (
+    "flat-4x3",
+    "flat-8x4",
+    "flat-15x6",
+    "flat-36x12",
     "flat-3x2",
     "flat-6x3",
     "flat-10x5",
@@ -1049,6 +1301,27 @@ def doc_block(board: dict[str, Any], name: str) -> str:
     """A Markdown block of leaderboard figures, from the board's JSON (``Board.as_json``)."""
     ranking = board["ranking"]
     suite = f"suite {board['suite']} (`{board['suite_hash']}`)"
+    if name == "ranking" and "splits" in board:
+        lines = [
+            f"Leaderboard, {suite}: score = 100 x the mean of normalised run scores over the "
+            f"{len(board['splits']['test'])} held-out test tasks (a run that splits or leaves the ground "
+            "fails and scores -2), 95% stratified bootstrap interval; train = the same over the "
+            f"{len(board['splits']['train'])} train tasks; failed = share of test runs that failed; "
+            "(n) = a budget, not comparable.",
+            "",
+            "| # | policy | score | 95% CI | train | failed | lineage | runs |",
+            "|---|---|---:|---|---:|---:|---|---:|",
+        ]
+        total = len(board["tasks"])
+        for r in ranking:
+            rank = str(r["rank"]) if r["complete"] else f"({r['rank']})"
+            runs = f"{r['runs']} ({len(r['tasks'])}/{total} tasks)" if not r["complete"] else str(r["runs"])
+            lin = r["lineage"].get("kind", "unknown")
+            lines.append(
+                f"| {rank} | {r['policy']} | {r['score']:.1f} | [{r['ci95'][0]:.1f}, {r['ci95'][1]:.1f}] | "
+                f"{_fmt(r['splits']['train']['score'])} | {_pct(r['failure_rate'])} | {lin} | {runs} |"
+            )
+        return "\n".join(lines)
     if name == "ranking":
         lines = [
             f"Leaderboard, {suite}: score = 100 x IQM of normalised run scores, 95% stratified "
@@ -1076,8 +1349,9 @@ def doc_block(board: dict[str, Any], name: str) -> str:
             "| policy | task | seeds | velocity (x five) | per-seed velocity | score [95% CI] | runs with a split |",
             "|---|---|---:|---|---|---|---:|",
         ]
+        shown = [t for t in _LEARNED_TASKS if t in board["tasks"]]
         for r in learned:
-            for t in _LEARNED_TASKS:
+            for t in shown:
                 tr = r["tasks"].get(t)
                 if tr is None:
                     continue

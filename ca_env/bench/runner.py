@@ -37,6 +37,7 @@ from ca_env.bench.protocol import (
     resolve_policy,
     uses_fast_path,
 )
+from ca_env.bench.scoring import V2_COLUMNS
 from ca_env.bench.store import ResultStore, claim_owner, keep_leases
 from ca_env.bench.suite import Suite
 from ca_env.core.world import parse_shape
@@ -159,6 +160,7 @@ def _row(suite: Suite, cell: Cell, result: Evaluation, wall_s: float) -> dict[st
         "evaluator": result.evaluator,
         "scheduler": SCHEDULER,
         "wall_s": wall_s,
+        **{c: getattr(m, c) for c in V2_COLUMNS},
     }
 
 

@@ -10,7 +10,9 @@ Per cell (one seed of one task), from the trace of R rounds:
 * ``largest_final``: modules in the largest piece after round R, as a share of all modules
 * ``deadlock_round``: first round at whose end nothing could move (as the evaluator reports it)
 
-The ranking score of a cell::
+Suites v0 and v1 rank by the v1 law below; suite v2 by the v2 law (the section after it).
+
+The v1 ranking score of a cell::
 
     progress = clip(velocity / v_ref, -1, 2)                      (flat tasks)
     progress = clip(velocity / v_ref, -1, 2) + pass_score         (obstacle tasks)
@@ -30,11 +32,35 @@ the end of this module): the IQM is robust to a few outlying runs yet uses half 
 every task weighs the same because every task of a suite has the same number of seeds. (Until
 leaderboard v1 the ranking score was the mean of the task means; the board still shows it as
 ``mean``.)
+
+The v2 law (suite v2) pays for locomotion of the whole robot on the ground and nothing else:
+
+* a run **fails** when the robot ever splits or ends a round airborne (no module touching the
+  terrain); a failed run scores ``FAIL_SCORE`` = -200, below every run that did not fail (those
+  score at least -100) and so below ``stay`` (0), whatever it gained;
+* progress is the **westmost module's** displacement: the robot has moved as far as its last
+  module has, so stretching (the front runs ahead, the rear stays) earns nothing;
+* the reference speed is the caterpillar's for the robot's *own* height over the run:
+  ``v_ref = 1 / (3 h + 1)`` with ``h = min(H, mean bounding-box height over the rounds)``, so a
+  robot that flattens to gain speed is measured against the faster, flatter caterpillar and
+  earns nothing for the flattening (a tower is measured against its starting height);
+* no upper cap: a policy faster than the caterpillar earns more (no two policies tie at a cap)::
+
+    progress = max(westmost displacement / R / v_ref, -1) + pass_score   (pass_score: as in v1)
+    score    = 100 * progress                                   (not failed)
+    score    = min(0, 100 * progress) on a "shape" task unless back in shape within SHAPE_ROUNDS
+    score    = FAIL_SCORE                                        (failed)
+
+A deadlock or livelock is not a failure: the robot just stops gaining. A policy's v2 score is
+100 x the **mean** (never a trimmed mean: every failed run counts) of its normalised run scores
+over the ``test`` split, with a 95 % stratified bootstrap interval; the IQM is shown beside it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -42,6 +68,13 @@ SPLIT_PENALTY = 100.0
 PER_SPLIT_PENALTY = 10.0
 MAX_COUNTED_SPLITS = 10
 PROGRESS_CLIP = (-1.0, 2.0)
+#: v2: what a failed run (split, or a round ended airborne) scores: below any run that did not fail
+FAIL_SCORE = -200.0
+#: v2: the lowest progress a run that did not fail is credited with (westward drift)
+PROGRESS_FLOOR = -1.0
+#: v2: rounds after passing the obstacle within which a "shape" task's robot must be back in shape
+#: (a 10x5 caterpillar re-forms its tread in about 3 (W + H) rounds after a bump; 600 is 4x that)
+SHAPE_ROUNDS = 600
 
 
 @dataclass(frozen=True)
@@ -56,6 +89,14 @@ class Trace:
     modules: int
     deadlock_round: int | None = None
     moves: int = 0
+    max_x: np.ndarray | None = None  # (R,) int64 eastmost module x
+    min_y: np.ndarray | None = None  # (R,) int64 lowest module y
+    max_y: np.ndarray | None = None  # (R,) int64 highest module y
+    start_min_x: int = 0  # westmost module x at the start
+    shape: tuple[int, int, int] | None = None  # the start block (W, H, D)
+    airborne_rounds: int = 0  # rounds that ended with no module touching the terrain
+    first_airborne_round: int | None = None
+    livelock_round: int | None = None
 
     @property
     def rounds(self) -> int:
@@ -79,9 +120,42 @@ class CellMetrics:
     largest_final: float
     deadlock_round: int | None
     moves: int
+    # v2 columns (None in rows stored before them)
+    airborne_rounds: int | None = None
+    first_airborne_round: int | None = None
+    livelock_round: int | None = None
+    final_min_y: int | None = None  # the lowest module's y after the last round
+    final_width: int | None = None  # the robot's bounding box after the last round
+    final_height: int | None = None
+    compactness: float | None = None  # bounding-box volume / modules after the last round (1 = solid)
+    westmost_displacement: float | None = None  # westmost module x, last round minus start
+    mean_height: float | None = None  # bounding-box height, mean over the rounds
+    shape_round: int | None = None  # first round from the pass on with the robot back in shape
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
+
+
+#: the columns a v2 row adds to v1's (``CellMetrics`` fields with a None default)
+V2_COLUMNS = (
+    "airborne_rounds",
+    "first_airborne_round",
+    "livelock_round",
+    "final_min_y",
+    "final_width",
+    "final_height",
+    "compactness",
+    "westmost_displacement",
+    "mean_height",
+    "shape_round",
+)
+
+
+def in_shape(width: np.ndarray, height: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Whether a bounding box of (width, height) is the start block's shape again: W-2..W+2
+    wide and H-1..H+1 high (neither a flattened strip nor a tower)."""
+    w, h = shape[0], shape[1]
+    return (np.abs(np.asarray(width) - w) <= 2) & (np.abs(np.asarray(height) - h) <= 1)
 
 
 def measure(trace: Trace, pass_x: int | None) -> CellMetrics:
@@ -98,6 +172,27 @@ def measure(trace: Trace, pass_x: int | None) -> CellMetrics:
         hits = np.flatnonzero(np.asarray(trace.min_x) >= pass_x)
         pass_round = int(hits[0]) + 1 if len(hits) else None
     displacement = float(trace.centroid_x[-1] - trace.start_centroid_x)
+    v2: dict = {}
+    if trace.max_x is not None and trace.min_y is not None and trace.max_y is not None:
+        width = np.asarray(trace.max_x) - np.asarray(trace.min_x) + 1
+        height = np.asarray(trace.max_y) - np.asarray(trace.min_y) + 1
+        depth = trace.shape[2] if trace.shape else 1
+        shape_round = None
+        if trace.shape is not None and pass_round is not None:
+            ok = np.flatnonzero(in_shape(width[pass_round - 1 :], height[pass_round - 1 :], trace.shape))
+            shape_round = pass_round + int(ok[0]) if len(ok) else None
+        v2 = dict(
+            airborne_rounds=int(trace.airborne_rounds),
+            first_airborne_round=trace.first_airborne_round,
+            livelock_round=trace.livelock_round,
+            final_min_y=int(trace.min_y[-1]),
+            final_width=int(width[-1]),
+            final_height=int(height[-1]),
+            compactness=float(width[-1] * height[-1] * depth) / trace.modules,
+            westmost_displacement=float(trace.min_x[-1] - trace.start_min_x),
+            mean_height=float(height.mean()),
+            shape_round=shape_round,
+        )
     return CellMetrics(
         rounds=rounds,
         modules=int(trace.modules),
@@ -112,6 +207,7 @@ def measure(trace: Trace, pass_x: int | None) -> CellMetrics:
         largest_final=float(trace.largest[-1]) / trace.modules,
         deadlock_round=trace.deadlock_round,
         moves=int(trace.moves),
+        **v2,
     )
 
 
@@ -132,6 +228,54 @@ def cell_score(
     intact = connected_share * largest_final
     penalty = SPLIT_PENALTY * (splits > 0) + PER_SPLIT_PENALTY * min(splits, MAX_COUNTED_SPLITS)
     return 100.0 * progress * intact - penalty
+
+
+def failed(row: Mapping[str, Any]) -> bool:
+    """v2: the run split the robot or ended a round with no module touching the terrain."""
+    return row["splits"] > 0 or (row.get("airborne_rounds") or 0) > 0
+
+
+def cell_score_v2(row: Mapping[str, Any], task: Any) -> float:
+    """The v2 score of one run (module docstring): ``row`` holds the CellMetrics columns,
+    ``task`` is its :class:`~ca_env.bench.suite.Task` (shape, v_ref, pass_x, family)."""
+    if failed(row):
+        return FAIL_SCORE
+    rounds = row["rounds"]
+    height = int(task.shape.split("x")[1])
+    h_eff = min(float(height), float(row["mean_height"]))
+    v_ref = max(task.v_ref, 1.0 / (3.0 * h_eff + 1.0))
+    progress = max(PROGRESS_FLOOR, row["westmost_displacement"] / rounds / v_ref)
+    if task.pass_x is not None and row["pass_round"] is not None:
+        progress += 1.0 - (row["pass_round"] - 1) / rounds
+    score = 100.0 * progress
+    if task.family == "shape" and not reshaped(row, task):
+        score = min(0.0, score)
+    return score
+
+
+def reshaped(row: Mapping[str, Any], task: Any) -> bool:
+    """A "shape" task's goal: past the obstacle and back in shape within SHAPE_ROUNDS rounds."""
+    return (
+        row["pass_round"] is not None
+        and row["shape_round"] is not None
+        and row["shape_round"] - row["pass_round"] <= SHAPE_ROUNDS
+    )
+
+
+def run_score(row: Mapping[str, Any], task: Any) -> float:
+    """The score of one stored run under its suite's law: v2 for tasks with a split, v1 else."""
+    if task.split:
+        return cell_score_v2(row, task)
+    return cell_score(
+        row["velocity"],
+        task.v_ref,
+        row["rounds"],
+        row["connected_share"],
+        row["largest_final"],
+        row["splits"],
+        task.pass_x is not None,
+        row["pass_round"],
+    )
 
 
 def score_metrics(m: CellMetrics, v_ref: float, obstacle: bool) -> float:

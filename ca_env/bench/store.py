@@ -68,9 +68,34 @@ CREATE TABLE results (
     hardware TEXT NOT NULL,
     date TEXT NOT NULL,               -- UTC ISO 8601
     wall_s REAL NOT NULL,
+    airborne_rounds INTEGER,          -- v2 columns (NULL in rows written before them)
+    first_airborne_round INTEGER,
+    livelock_round INTEGER,
+    final_min_y INTEGER,
+    final_width INTEGER,
+    final_height INTEGER,
+    compactness REAL,
+    westmost_displacement REAL,
+    mean_height REAL,
+    shape_round INTEGER,
     PRIMARY KEY (policy, suite, task, seed)
 );
 """
+
+#: results columns added within schema version 1 (nullable): a file written before them gains them
+#: on its first read-write open; a read-only open reads them as NULL
+ADDED_COLUMNS = {
+    "airborne_rounds": "INTEGER",
+    "first_airborne_round": "INTEGER",
+    "livelock_round": "INTEGER",
+    "final_min_y": "INTEGER",
+    "final_width": "INTEGER",
+    "final_height": "INTEGER",
+    "compactness": "REAL",
+    "westmost_displacement": "REAL",
+    "mean_height": "REAL",
+    "shape_round": "INTEGER",
+}
 
 _FAILURES_SCHEMA = """
 CREATE TABLE IF NOT EXISTS failures (
@@ -150,6 +175,7 @@ COLUMNS = (
     "hardware",
     "date",
     "wall_s",
+    *ADDED_COLUMNS,
 )
 
 
@@ -187,6 +213,8 @@ def _check_schema(path: Path, con: sqlite3.Connection) -> None:
         if name not in tables:
             continue
         found = {c[1]: (c[2].upper(), c[3]) for c in con.execute(f"PRAGMA table_info({name})")}
+        if name == "results":  # columns added within version 1 may be missing from older files
+            expected = [c for c in expected if c[0] in found or c[0] not in ADDED_COLUMNS]
         for column, decl, _notnull in expected:
             if column not in found:
                 raise DatabaseError(f"{path}: table {name!r} has no column {column!r}; left untouched")
@@ -345,8 +373,13 @@ class ResultStore:
         uri = f"{self.path.resolve().as_uri()}?mode={'ro' if readonly else 'rw'}"
         self.con = sqlite3.connect(uri, uri=True, timeout=LOCK_TIMEOUT_S)
         if not readonly:
-            # files written before these tables existed gain them here (after the checks)
+            # files written before these tables and columns existed gain them here (after the checks)
             self.con.executescript(_FAILURES_SCHEMA + _CLAIMS_SCHEMA)
+            have = {c[1] for c in self.con.execute("PRAGMA table_info(results)")}
+            with self.con:
+                for column, decl in ADDED_COLUMNS.items():
+                    if column not in have:
+                        self.con.execute(f"ALTER TABLE results ADD COLUMN {column} {decl}")
 
     def close(self) -> None:
         self.con.close()
@@ -501,7 +534,9 @@ class ResultStore:
             self.write(row)
 
     def rows(self, suite: str | None = None) -> list[dict[str, Any]]:
-        query = f"SELECT {', '.join(COLUMNS)} FROM results"
+        have = {c[1] for c in self.con.execute("PRAGMA table_info(results)")}
+        selected = ", ".join(c if c in have else f"NULL AS {c}" for c in COLUMNS)
+        query = f"SELECT {selected} FROM results"
         args: tuple = ()
         if suite is not None:
             query += " WHERE suite = ?"

@@ -17,6 +17,12 @@ Version history:
   bumps of height 10 for 40x20), stairs of rise 1 and 2, pits of depth 1 to h-1, and two more
   layered tasks (3 layers of 6x3, 5 layers of 10x5 over pits). 10 seeds a task, the same for
   every task so that each weighs the same in the interquartile mean (``scoring``).
+* ``v2``: 38 tasks in two splits and seven families (:data:`FAMILIES`). The ``train`` split (16
+  tasks of v1) is the only one ``train/``, ``train/evolve.py`` and ``ca-env search`` use by
+  default; the ``test`` split (22 tasks none of them was tuned on: other robot sizes, new random
+  fields, a new mixed course, pits and bumps at other widths and gaps, tall walls and steps, a
+  family "arrive in shape") is the one the board's headline score is computed on. Scored by the
+  v2 law (``scoring``): a run that splits or ends a round airborne fails.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ca_env.bench.scoring import SHAPE_ROUNDS
 from ca_env.core.world import parse_shape
 
 COURSES_DIR = Path(__file__).with_name("courses")
@@ -36,6 +43,19 @@ _MAP_PREFIX = "map:courses/"
 ENV_LOCOMOTION = "ca_env/Locomotion-v0"
 ENV_OBSTACLES = "ca_env/Obstacles-v0"
 ENV_LAYERS = "ca_env/Layers-v0"
+
+#: v2 task families: what a per-family score on the board answers
+FAMILIES = {
+    "flat": "flat ground, robots of 3x2 to 20x10",
+    "obstacles": "bumps, steps, stairs, rough fields and mixed courses up to h-1 high",
+    "tall": "walls and steps of height h and more (the 8-rule set deadlocks, the 22-rule set climbs)",
+    "pits": "floor pits up to h-1 deep",
+    "layers": "stacked layers (the paper's Fig. 4)",
+    "large": "robots of 400 modules and more",
+    "shape": f"arrive in shape: back to W-2..W+2 wide and H-1..H+1 high within {SHAPE_ROUNDS} rounds of passing",
+}
+#: v2 splits: searches and learners may tune on ``train``; the headline is computed on ``test``
+SPLITS = ("train", "test")
 
 
 @dataclass(frozen=True)
@@ -49,6 +69,13 @@ class Task:
     pass_x: int | None  # obstacle passed once every module has x >= pass_x; None: no obstacle
     v_ref: float  # reference velocity for normalising (caterpillar speed 1/(3h+1))
     description: str = field(default="", compare=False)
+    family: str = ""  # v2: one of FAMILIES ("" in v0/v1, whose hashes do not cover it)
+    split: str = ""  # v2: "train" or "test" ("" in v0/v1)
+
+    @property
+    def obstacle(self) -> bool:
+        """Whether the task has an obstacle to pass (``pass_x``)."""
+        return self.pass_x is not None
 
     @property
     def shape(self) -> str:
@@ -84,6 +111,9 @@ class Task:
             "pass_x": self.pass_x,
             "v_ref": round(self.v_ref, 12),
         }
+        if self.split:  # v2 on: what a task is for is part of what defines it
+            d["family"] = self.family
+            d["split"] = self.split
         spec = self.terrain_spec
         if spec.startswith(_MAP_PREFIX):
             text = (COURSES_DIR / spec[len(_MAP_PREFIX) :]).read_bytes()
@@ -95,6 +125,19 @@ class Task:
 class Suite:
     version: str
     tasks: tuple[Task, ...]
+
+    @property
+    def has_splits(self) -> bool:
+        """v2 on: tasks carry a split and a family, and the v2 score applies."""
+        return any(t.split for t in self.tasks)
+
+    def split(self, name: str) -> tuple[Task, ...]:
+        """The tasks of one split (every task for a suite without splits)."""
+        if name not in SPLITS:
+            raise KeyError(f"unknown split {name!r} (splits: {', '.join(SPLITS)})")
+        if not self.has_splits:
+            return self.tasks
+        return tuple(t for t in self.tasks if t.split == name)
 
     def task(self, name: str) -> Task:
         for t in self.tasks:
@@ -272,10 +315,86 @@ def _suite_v1() -> Suite:
     return Suite("v1", tuple(v0 + [dataclasses.replace(t, seeds=seeds_for(t)) for t in new]))
 
 
+def _suite_v2() -> Suite:
+    """16 tasks of v1 as the ``train`` split, 22 held-out tasks as the ``test`` split."""
+    v1 = _suite_v1()
+    train_families = {
+        "flat-3x2": "flat",
+        "flat-6x3": "flat",
+        "flat-10x5": "flat",
+        "flat-20x10": "flat",
+        "bumps-h1": "obstacles",
+        "bumps-h2": "obstacles",
+        "bumps-h3": "obstacles",
+        "bumps-h4": "obstacles",
+        "rough-h4": "obstacles",
+        "mixed": "obstacles",
+        "stairs-h1": "obstacles",
+        "wall-h5": "tall",
+        "wall-h10": "tall",
+        "pits-d2": "pits",
+        "layers-10x5x5": "layers",
+        "layers-10x5x5-bumps": "layers",
+    }
+    seeds = tuple(range(SEEDS_V1))
+    train = [
+        dataclasses.replace(v1.task(name), family=family, split="train")
+        for name, family in train_families.items()
+    ]
+
+    def held_out(
+        family: str, name: str, env_id: str, shape: str, terrain: str, rounds: int, pass_x, text: str
+    ) -> Task:
+        task = make_task(name, env_id, shape, terrain, rounds, pass_x, text, seeds=seeds)
+        return dataclasses.replace(task, family=family, split="test")
+
+    obs, lay, flat = ENV_OBSTACLES, ENV_LAYERS, ENV_LOCOMOTION
+    test = [
+        held_out("flat", "flat-4x3", flat, "4x3", "flat", 1000, None, "a small robot of a size no v1 task has"),
+        held_out("flat", "flat-8x4", flat, "8x4", "flat", 1000, None, "8x4 on flat ground"),
+        held_out("flat", "flat-15x6", flat, "15x6", "flat", 1000, None, "a wide robot of 90 modules"),
+        held_out("obstacles", "bumps-8x4-h3-w3", obs, "8x4", "bumps:x=10,h=3,w=3,gap=10,n=2", 2500, 26,
+                 "two wide bumps of height h-1 = 3, 10 apart"),
+        held_out("obstacles", "bumps-12x6-h5-w1", obs, "12x6", "bumps:x=14,h=5,w=1,gap=5,n=3", 3000, 27,
+                 "three thin bumps of height h-1 = 5, 5 apart"),
+        held_out("obstacles", "stairs-8x4-h1", obs, "8x4", "stairs:x=10,h=1,w=2,n=3", 2000, 16,
+                 "3 stairs of rise 1, 2 deep"),
+        held_out("obstacles", "rough-6x4-h3", obs, "6x4", "random:h=3,seed=7,x=8,length=30", 3000, 38,
+                 "30 columns of random height 0-3 (a field no v1 task has)"),
+        held_out("obstacles", "rough-10x5-h4-s11", obs, "10x5", "random:h=4,seed=11,x=12,length=30", 3000, 42,
+                 "30 columns of random height 0-4, another seed than v1's"),
+        held_out("obstacles", "mixed-v2", obs, "8x4", _MAP_PREFIX + "mixed-v2.map", 4000, 56,
+                 "pit, thin bump, steps up and a drop, shallow pit, bump (courses/mixed-v2.map)"),
+        held_out("tall", "wall-6x4-h4", obs, "6x4", "wall:x=8,h=4,w=2", 2000, 10, "a wall of height h = 4"),
+        held_out("tall", "wall-8x4-h8", obs, "8x4", "wall:x=10,h=8,w=2", 3000, 12, "a wall of height 2h = 8"),
+        held_out("tall", "step-6x3-h9", obs, "6x3", "step:x=8,h=9", 3000, 8, "a step of height 3h = 9"),
+        held_out("pits", "pits-8x4-d3-w3", obs, "8x4", "pits:x=10,d=3,w=3,gap=8,n=2", 2500, 24,
+                 "two pits 3 wide and h-1 = 3 deep"),
+        held_out("pits", "pits-6x3-d2-w1", obs, "6x3", "pits:x=8,d=2,w=1,gap=5,n=3", 2000, 21,
+                 "three thin pits of depth h-1 = 2, 5 apart"),
+        held_out("pits", "pits-12x6-d5-w2", obs, "12x6", "pits:x=14,d=5,w=2,gap=10,n=2", 3000, 28,
+                 "two pits of depth h-1 = 5"),
+        held_out("layers", "layers-6x4x3-rough", lay, "6x4x3", "random:h=2,seed=3,x=8,length=20", 2500, 28,
+                 "3 stacked layers over a random field of height 0-2"),
+        held_out("layers", "layers-8x4x4-pits", lay, "8x4x4", "pits:x=10,d=2,w=2,gap=8,n=2", 2500, 22,
+                 "4 stacked layers over pits of depth 2"),
+        held_out("large", "flat-36x12", flat, "36x12", "flat", 1000, None, "432 modules on flat ground"),
+        held_out("large", "bumps-36x12-h6", obs, "36x12", "bumps:x=38,h=6,w=3,gap=8,n=1", 3500, 41,
+                 "a bump of height 6 for a 432-module robot (height 12)"),
+        held_out("shape", "shape-6x4-wall8", obs, "6x4", "wall:x=8,h=8,w=2", 4000, 10,
+                 "over a wall of height 2h = 8, then back in shape"),
+        held_out("shape", "shape-10x5-bump4", obs, "10x5", "bumps:x=12,h=4,w=3,gap=8,n=1", 3000, 15,
+                 "over a bump of height h-1 = 4, then back in shape"),
+        held_out("shape", "shape-8x4-step3", obs, "8x4", "step:x=10,h=3", 3000, 10,
+                 "up a step of height h-1 = 3, then back in shape"),
+    ]  # fmt: skip
+    return Suite("v2", tuple(train + test))
+
+
 #: suite version -> Suite. Never edit a released suite: add the next version.
-SUITES: dict[str, Suite] = {"v0": _suite_v0(), "v1": _suite_v1()}
+SUITES: dict[str, Suite] = {"v0": _suite_v0(), "v1": _suite_v1(), "v2": _suite_v2()}
 #: the suite ``ca-env bench`` and ``make run`` use unless told otherwise
-DEFAULT_SUITE = "v1"
+DEFAULT_SUITE = "v2"
 
 
 def get_suite(version: str) -> Suite:

@@ -38,11 +38,34 @@ S_SKIPPED = 11  # chosen moves not executed because they had become illegal
 S_LOGGED = 12  # entries written to the move log
 S_STATE_CHANGES = 13  # state changes without a move
 S_DIRTY = 14  # 1 when a move this round may have split the robot (a full flood fill decides)
-NUM_STATS = 15
+S_TOUCHING = 15  # modules that touch the terrain now (a face neighbour is floor or obstacle)
+S_AIRBORNE_ROUNDS = 16  # rounds that ended with no module touching the terrain
+S_FIRST_AIRBORNE = 17  # first round (1-based) that ended airborne, -1 if none
+S_SUPPORT = 18  # the world's support rule, a setting kept with its counters: SUPPORT_NONE | SUPPORT_GROUND
+S_REFUSED = 19  # moves refused by the support rule (they would have left the robot airborne)
+S_LAST_MOVE_ROUND = 20  # last round (1-based) in which a module moved, 0 if none yet
+S_LAST_CHANGE_ROUND = 21  # last round (1-based) in which a module changed state without moving, 0 if none
+S_LIVELOCK = (
+    22  # first round at whose end no module had moved for LIVELOCK_ROUNDS rounds while states changed
+)
+S_MIN_X = 23  # westmost module x after the last round
+S_MAX_X = 24  # eastmost module x then
+S_MIN_Y = 25  # lowest module y then
+S_MAX_Y = 26  # highest module y then
+NUM_STATS = 27
 
 STATUS_OK = 0
 STATUS_GROW_X = 1
 STATUS_GROW_Y = 2
+
+#: support rules (``S_SUPPORT``): "none" is the paper's model (no gravity); under "ground" a move
+#: that would leave no module of the robot touching the terrain is refused
+SUPPORT_NONE = 0
+SUPPORT_GROUND = 1
+
+#: a world in which no module has moved for this many rounds while module states still change is
+#: in a livelock (``S_LIVELOCK``); the choice is justified in docs/model (livelock)
+LIVELOCK_ROUNDS = 50
 
 SCHED_ROUND_ROBIN = 0
 SCHED_ASYNC = 1
@@ -264,19 +287,44 @@ def locally_connected(cells, b, z, gx, gy, dx, dy):
     return (need & ~reach) == 0
 
 
+@nb.njit(inline="always")
+def touches_terrain(cells, b, z, gx, gy):
+    """Whether a module at window cell (gx, gy) has floor or an obstacle as a face neighbour.
+
+    Terrain is the same in every layer, so a neighbour in z is never terrain: four reads."""
+    return (
+        cells[b, z, gy - 1, gx] == 1
+        or cells[b, z, gy + 1, gx] == 1
+        or cells[b, z, gy, gx - 1] == 1
+        or cells[b, z, gy, gx + 1] == 1
+    )
+
+
 @nb.njit(cache=True, inline="always")
 def apply_move(cells, pos, state, stats, x0, y0, b, i, d, new_state):
-    """Move module i one step in direction d (already known legal) and/or set its state."""
+    """Move module i one step in direction d (already known legal) and/or set its state.
+
+    Returns False, changing nothing, when the world's support rule refuses the move (under
+    ``SUPPORT_GROUND``, a move that would leave no module touching the terrain); True otherwise.
+    """
     x = pos[b, i, 0]
     y = pos[b, i, 1]
     z = pos[b, i, 2]
     gx = x - x0[b]
     gy = y - y0
-    if new_state >= 0:
-        state[b, i] = new_state
+    rnd = stats[b, S_ROUNDS] + 1
     if d != 0:
         dx = _DIRS[d, 0]
         dy = _DIRS[d, 1]
+        touched = touches_terrain(cells, b, z, gx, gy)
+        touches = touches_terrain(cells, b, z, gx + dx, gy + dy)
+        touching = stats[b, S_TOUCHING] - touched + touches
+        if touching == 0 and stats[b, S_SUPPORT] == SUPPORT_GROUND:
+            stats[b, S_REFUSED] += 1
+            return False
+        stats[b, S_TOUCHING] = touching
+        if new_state >= 0:
+            state[b, i] = new_state
         cells[b, z, gy, gx] = EMPTY
         pos[b, i, 0] = x + dx
         pos[b, i, 1] = y + dy
@@ -284,6 +332,7 @@ def apply_move(cells, pos, state, stats, x0, y0, b, i, d, new_state):
         gy += dy
         stats[b, S_SUM_X] += dx
         stats[b, S_MOVES] += 1
+        stats[b, S_LAST_MOVE_ROUND] = rnd
         if dx < 0:
             stats[b, S_WEST] += 1
         cells[b, z, gy, gx] = MODULE + state[b, i]
@@ -295,10 +344,13 @@ def apply_move(cells, pos, state, stats, x0, y0, b, i, d, new_state):
             and not locally_connected(cells, b, z, gx - dx, gy - dy, dx, dy)
         ):
             stats[b, S_DIRTY] = 1
-        return
+        return True
     if new_state >= 0:
+        state[b, i] = new_state
         stats[b, S_STATE_CHANGES] += 1
+        stats[b, S_LAST_CHANGE_ROUND] = rnd
     cells[b, z, gy, gx] = MODULE + state[b, i]
+    return True
 
 
 @nb.njit(inline="always")
@@ -315,7 +367,8 @@ def _enclosed(cells, b, z, gx, gy):
 
 @nb.njit(cache=True, inline="always")
 def _fire(cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx, ry, rule_counts, moves_only):
-    """Apply the first matching rule to module i; return the rule index or -1."""
+    """Apply the first matching rule to module i; return the rule index, or -1 when none matched
+    or the support rule refused its move (the module then stays as it is)."""
     z = pos[b, i, 2]
     gx = pos[b, i, 0] - x0[b]
     gy = pos[b, i, 1] - y0
@@ -323,7 +376,8 @@ def _fire(cells, pos, state, stats, x0, y0, b, i, forbid, moves, set_states, rx,
         return -1
     k = match_rule(cells, b, z, gx, gy, forbid, rx, ry)
     if k >= 0:
-        apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k])
+        if not apply_move(cells, pos, state, stats, x0, y0, b, i, moves[k], set_states[k]):
+            return -1
         rule_counts[b, k] += 1
     return k
 
@@ -472,9 +526,20 @@ def fill_window(cells, pos, state, x0, y0, b, tmap, tx0, ty0):
 
 @nb.njit(cache=True)
 def end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, check_conn, wpos, stack):
-    """Book-keeping after a round: connectivity, then keep the window around the robot."""
+    """Book-keeping after a round: connectivity, contact with the terrain, a livelock, the
+    robot's bounding box, then keep the window around the robot."""
     stats[b, S_ROUNDS] += 1
     rnd = stats[b, S_ROUNDS]
+    if stats[b, S_TOUCHING] == 0:
+        stats[b, S_AIRBORNE_ROUNDS] += 1
+        if stats[b, S_FIRST_AIRBORNE] < 0:
+            stats[b, S_FIRST_AIRBORNE] = rnd
+    if (
+        stats[b, S_LIVELOCK] < 0
+        and stats[b, S_LAST_CHANGE_ROUND] == rnd
+        and rnd - stats[b, S_LAST_MOVE_ROUND] >= LIVELOCK_ROUNDS
+    ):
+        stats[b, S_LIVELOCK] = rnd
     if check_conn:
         if stats[b, S_DIRTY] or stats[b, S_COMPONENTS] != 1:
             count, largest = world_components(cells, pos, x0, y0, b, wpos, stack)
@@ -488,15 +553,23 @@ def end_of_round(cells, pos, state, x0, y0, stats, b, tmap, tx0, ty0, rx, ry, ch
     height = cells.shape[2]
     min_x = pos[b, 0, 0]
     max_x = min_x
-    max_y = pos[b, 0, 1]
+    min_y = pos[b, 0, 1]
+    max_y = min_y
     for i in range(1, n):
         x = pos[b, i, 0]
+        y = pos[b, i, 1]
         if x < min_x:
             min_x = x
         if x > max_x:
             max_x = x
-        if pos[b, i, 1] > max_y:
-            max_y = pos[b, i, 1]
+        if y < min_y:
+            min_y = y
+        if y > max_y:
+            max_y = y
+    stats[b, S_MIN_X] = min_x
+    stats[b, S_MAX_X] = max_x
+    stats[b, S_MIN_Y] = min_y
+    stats[b, S_MAX_Y] = max_y
     margin = max(rx, ry) + 2
     if max_y - y0 > height - 1 - margin:
         stats[b, S_STATUS] = STATUS_GROW_Y
@@ -522,7 +595,8 @@ def execute_in_order(cells, pos, state, stats, x0, y0, b, order, actions, new_st
     """Execute world b's chosen actions in ``order``, re-checking legality at each turn.
 
     ``actions[i]`` is a direction, ``new_states[i]`` a state or -1 (both rows of world b). A move that is no
-    longer legal when its turn comes is skipped (and counted); a state change still applies.
+    longer legal when its turn comes is skipped (and counted), and so is one the support rule
+    refuses (counted in ``S_REFUSED``); a state change still applies.
     Returns the number of executed moves or state changes.
     """
     logging = log.shape[1] > 0  # the RL step passes an empty log: no call per move then
@@ -541,7 +615,11 @@ def execute_in_order(cells, pos, state, stats, x0, y0, b, order, actions, new_st
                 d = 0
                 if s < 0:
                     continue
-        apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
+        if not apply_move(cells, pos, state, stats, x0, y0, b, i, d, s):
+            if s < 0:
+                continue
+            d = 0
+            apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
         if logging:
             _log(log, stats, b, rnd, step, i, d)
         done += 1
@@ -630,7 +708,8 @@ def run_rule_rounds(
                         k = _match_flat(flat, where[i], deltas, kill, all_rules)
                         if k >= 0:
                             d = moves[k]
-                            apply_move(cells, pos, state, stats, x0, y0, b, i, d, set_states[k])
+                            if not apply_move(cells, pos, state, stats, x0, y0, b, i, d, set_states[k]):
+                                continue  # refused by the support rule: the module stays
                             where[i] += _DIRS[d, 1] * width + _DIRS[d, 0]
                             rule_counts[b, k] += 1
                             matched += 1
@@ -699,6 +778,16 @@ def count_components(cells, pos, x0, y0, out):
         c, big = world_components(cells, pos, x0, y0, b, wpos, stack)
         out[b, 0] = c
         out[b, 1] = big
+
+
+@nb.njit(parallel=True, cache=True)
+def count_touching(cells, pos, x0, y0, out):
+    """``out[b]`` = modules of world b that touch the terrain (``S_TOUCHING`` from scratch)."""
+    for b in nb.prange(pos.shape[0]):
+        t = 0
+        for i in range(pos.shape[1]):
+            t += touches_terrain(cells, b, pos[b, i, 2], pos[b, i, 0] - x0[b], pos[b, i, 1] - y0)
+        out[b] = t
 
 
 @nb.njit(cache=True)

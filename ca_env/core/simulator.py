@@ -45,6 +45,13 @@ class RunSummary:
     largest_component: int
     connected_rounds: int
     splits: int
+    airborne_rounds: int  # rounds that ended with no module touching the terrain
+    first_airborne_round: int | None
+    livelock_round: int | None  # no move for kernels.LIVELOCK_ROUNDS rounds while states changed
+    refused_moves: int  # moves the support rule refused
+    final_min_y: int  # the lowest module's y after the last round
+    final_min_x: int  # the westmost module's x then
+    final_extent: tuple[int, int]  # (width, height) of the robot's bounding box then
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -74,6 +81,7 @@ class Simulator:
         seed: int = 0,
         check_connectivity: bool = True,
         log_capacity: int = 0,
+        support: str = "none",
     ) -> None:
         #: what the caller passed (a RuleSet keeps its rules as written for reference code)
         self.rules = rules
@@ -89,7 +97,9 @@ class Simulator:
             seed=seed,
             radius=(max(2, tables.radius_x), max(2, tables.radius_y)),
             initial_state=tables.initial_state,
+            support=support,
         )
+        self.support = support
         check_bytes(
             batch * max(0, log_capacity) * 32, f"a move log of {log_capacity} entries for {batch} world(s)"
         )
@@ -170,11 +180,7 @@ class Simulator:
 
     def extent(self, b: int = 0) -> tuple[int, int]:
         """(width, height) of world b's bounding box now (``final_extent`` after a run)."""
-        pos = self.world.pos[b]
-        return (
-            int(pos[:, 0].max() - pos[:, 0].min()) + 1,
-            int(pos[:, 1].max() - pos[:, 1].min()) + 1,
-        )
+        return world_extent(self.world, b)
 
     def summary(self, b: int = 0) -> RunSummary:
         return summarize(self.world, b, self.tables.rule_names, self.rule_counts)
@@ -186,6 +192,10 @@ class Simulator:
 def summarize(world: WorldBatch, b: int, rule_names: tuple[str, ...], rule_counts: np.ndarray) -> RunSummary:
     """The RunSummary of world b, read off its stats row."""
     s = world.stats[b]
+
+    def first(column: int) -> int | None:
+        return None if s[column] < 0 else int(s[column])
+
     n = world.modules
     rounds = int(s[K.S_ROUNDS])
     displacement = float(s[K.S_SUM_X] - world.start_sum_x[b]) / n
@@ -199,10 +209,26 @@ def summarize(world: WorldBatch, b: int, rule_names: tuple[str, ...], rule_count
         westward_moves=int(s[K.S_WEST]),
         moves_per_rule={name: int(c) for name, c in zip(rule_names, rule_counts[b], strict=True)},
         skipped_moves=int(s[K.S_SKIPPED]),
-        disconnected_round=None if s[K.S_SPLIT] < 0 else int(s[K.S_SPLIT]),
-        deadlock_round=None if s[K.S_DEADLOCK] < 0 else int(s[K.S_DEADLOCK]),
+        disconnected_round=first(K.S_SPLIT),
+        deadlock_round=first(K.S_DEADLOCK),
         components=int(s[K.S_COMPONENTS]),
         largest_component=int(s[K.S_LARGEST]),
         connected_rounds=int(s[K.S_CONNECTED_ROUNDS]),
         splits=int(s[K.S_SPLITS]),
+        airborne_rounds=int(s[K.S_AIRBORNE_ROUNDS]),
+        first_airborne_round=first(K.S_FIRST_AIRBORNE),
+        livelock_round=first(K.S_LIVELOCK),
+        refused_moves=int(s[K.S_REFUSED]),
+        final_min_y=int(world.pos[b, :, 1].min()),
+        final_min_x=int(world.pos[b, :, 0].min()),
+        final_extent=world_extent(world, b),
+    )
+
+
+def world_extent(world: WorldBatch, b: int) -> tuple[int, int]:
+    """(width, height) of world b's bounding box now."""
+    pos = world.pos[b]
+    return (
+        int(pos[:, 0].max() - pos[:, 0].min()) + 1,
+        int(pos[:, 1].max() - pos[:, 1].min()) + 1,
     )

@@ -21,6 +21,21 @@ from ca_env.core.terrain import Terrain, parse_terrain
 
 MAX_MODULES = 1_000_000
 
+#: the support rules a world can run under (``kernels.S_SUPPORT``): "none", the paper's model
+#: (no gravity: a robot may leave the ground), and "ground" (a move that would leave no module
+#: touching the floor or an obstacle is refused)
+SUPPORTS = {"none": K.SUPPORT_NONE, "ground": K.SUPPORT_GROUND}
+
+
+def check_support(support: str) -> int:
+    """The kernel code of a support rule, or a ValueError naming the choices."""
+    try:
+        return SUPPORTS[support]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"support must be one of {', '.join(map(repr, SUPPORTS))}, got {support!r}"
+        ) from None
+
 
 class ShapeError(ValueError):
     """An impossible robot shape or start position."""
@@ -97,14 +112,18 @@ class WorldBatch:
         radius: tuple[int, int] = (2, 2),
         initial_state: int = 0,
         seeds: Sequence[int] | None = None,
+        support: str = "none",
     ) -> WorldBatch:
         """B copies of the start configuration, each with its own random stream.
+
+        ``support`` is the world's support rule (:data:`SUPPORTS`), kept in its stats row.
 
         World b's stream comes from (seed, b); with ``seeds`` (then ``batch = len(seeds)``) it is
         instead the stream a one-world batch seeded ``seeds[b]`` gets, so one batch can play
         several seeds exactly as separate runs would (the benchmark's batched path)."""
         if seeds is not None:
             batch = len(seeds)
+        support_code = check_support(support)
         shape = parse_shape(shape)
         terrain = parse_terrain(terrain) if isinstance(terrain, str) else terrain
         if batch < 1:
@@ -145,7 +164,15 @@ class WorldBatch:
         world.stats[:, K.S_SPLIT] = -1
         world.stats[:, K.S_COMPONENTS] = 1
         world.stats[:, K.S_LARGEST] = shape.modules
+        world.stats[:, K.S_SUPPORT] = support_code
+        world.stats[:, K.S_FIRST_AIRBORNE] = -1
+        world.stats[:, K.S_LIVELOCK] = -1
+        world.stats[:, K.S_MIN_X] = start[:, 0].min()
+        world.stats[:, K.S_MAX_X] = start[:, 0].max()
+        world.stats[:, K.S_MIN_Y] = start[:, 1].min()
+        world.stats[:, K.S_MAX_Y] = start[:, 1].max()
         world.redraw()
+        world.stats[:, K.S_TOUCHING] = world.touching()
         return world
 
     @property
@@ -201,6 +228,12 @@ class WorldBatch:
         """(B, 2) int64: number of face-connected pieces and size of the largest, per world."""
         out = np.empty((self.batch, 2), dtype=np.int64)
         K.count_components(self.cells, self.pos, self.x0, self.y0, out)
+        return out
+
+    def touching(self) -> np.ndarray:
+        """(B,) int64: modules touching the terrain (a face neighbour is floor or obstacle)."""
+        out = np.empty(self.batch, dtype=np.int64)
+        K.count_touching(self.cells, self.pos, self.x0, self.y0, out)
         return out
 
     def centroid_x(self) -> np.ndarray:

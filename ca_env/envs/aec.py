@@ -172,8 +172,9 @@ class RoundRobinAECEnv(LatticeAgents, AECEnv):
         if not (legal >> d) & 1:
             self._round_illegal += 1
             d = 0
-        if d != 0 or s >= 0:
-            K.apply_move(w.cells, w.pos, w.state, w.stats, w.x0, w.y0, 0, i, d, s)
+        if (d != 0 or s >= 0) and not K.apply_move(w.cells, w.pos, w.state, w.stats, w.x0, w.y0, 0, i, d, s):
+            if s >= 0:  # the support rule refused the move: the state change still applies
+                K.apply_move(w.cells, w.pos, w.state, w.stats, w.x0, w.y0, 0, i, 0, s)
         self._turn += 1
         if self._turn == w.modules:
             self._end_round()

@@ -29,6 +29,11 @@ from ca_env.envs.config import EnvConfig
 _ALL_MOVES = (1 << NUM_ACTIONS) - 1
 
 
+def _first(value: np.int64) -> int | None:
+    """A stats "first round" column as an int, None when it never happened (-1)."""
+    return None if value < 0 else int(value)
+
+
 class LatticeBatch:
     """B worlds of one config, stepped together by arrays of actions.
 
@@ -59,7 +64,12 @@ class LatticeBatch:
     def reset(self, seed: int) -> None:
         """All worlds back to the start block; scheduler streams re-seeded from (seed, world)."""
         self.world = WorldBatch.create(
-            self.shape, self.terrain, batch=self.batch, seed=seed, radius=(self.margin, self.margin)
+            self.shape,
+            self.terrain,
+            batch=self.batch,
+            seed=seed,
+            radius=(self.margin, self.margin),
+            support=self.config.support,
         )
         b, n = self.batch, self.shape.modules
         self.illegal = np.zeros(b, dtype=np.int64)  # masked-out actions this episode
@@ -251,7 +261,7 @@ class LatticeBatch:
     def rounds(self) -> np.ndarray:
         return self.world.stats[:, K.S_ROUNDS]
 
-    def metrics(self, b: int) -> dict[str, float | int]:
+    def metrics(self, b: int) -> dict[str, float | int | None]:
         """World b's episode metrics, as the env views put them in ``infos``."""
         s = self.world.stats[b]
         rounds = int(s[K.S_ROUNDS])
@@ -267,6 +277,11 @@ class LatticeBatch:
             "skipped_moves": int(self.last_skipped[b]),
             "illegal_actions_total": int(self.illegal[b]),
             "skipped_moves_total": int(s[K.S_SKIPPED]),
+            "refused_moves_total": int(s[K.S_REFUSED]),
+            "airborne": bool(s[K.S_TOUCHING] == 0),
+            "airborne_rounds": int(s[K.S_AIRBORNE_ROUNDS]),
+            "deadlock_round": _first(s[K.S_DEADLOCK]),
+            "livelock_round": _first(s[K.S_LIVELOCK]),
         }
 
     def state_crop(self, b: int, width: int, height: int) -> np.ndarray:

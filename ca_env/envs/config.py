@@ -10,7 +10,7 @@ from ca_env.core.geometry import NUM_ACTIONS
 from ca_env.core.local import SHIELDS
 from ca_env.core.observe import num_channels
 from ca_env.core.terrain import Terrain, parse_terrain
-from ca_env.core.world import parse_shape
+from ca_env.core.world import SUPPORTS, check_support, parse_shape
 
 #: schedulers the env views support (the order in which a round's chosen actions run)
 ENV_SCHEDULERS = ("round-robin",)
@@ -25,6 +25,9 @@ SCHEDULES = ("round", "turns", "spaced")
 #: eastward step - the team's mean step), zero-sum over the team, minus mover_split_penalty when
 #: it tried a move in a round that ended split)
 REWARDS = ("team", "local")
+#: support: "none" (the paper's model: no gravity) or "ground" (a move that would leave no module
+#: touching the floor or an obstacle is refused at execution, like a move that became illegal)
+SUPPORT_RULES = tuple(SUPPORTS)
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class EnvConfig:
         0.0  # reward="local": charged to each module that tried a move in a round ending split
     )
     width_penalty: float = 0.0  # reward -= progress_weight * width_penalty * growth of the robot's x extent
+    support: str = "none"  # "ground": refuse moves that would leave the robot airborne (SUPPORT_RULES)
 
     def validated(self) -> EnvConfig:
         parse_shape(self.shape)
@@ -67,6 +71,7 @@ class EnvConfig:
         ):
             if value not in choices:
                 raise ValueError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+        check_support(self.support)
         for name in ("progress_weight", "split_penalty", "mover_split_penalty", "width_penalty"):
             value = getattr(self, name)
             if not isinstance(value, int | float) or not np.isfinite(value):

@@ -242,7 +242,9 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
     ``schedule="turns"``, PettingZoo's convention). With
     ``terminate_on_split=True`` the episode terminates as soon as the robot is in several pieces.
     ``infos[agent]`` (one shared dict) carries round, displacement, velocity, components,
-    largest_component, moves, illegal_actions and skipped_moves of the round, and their totals.
+    largest_component, moves, illegal_actions and skipped_moves of the round, and their totals;
+    ``refused_moves_total`` (moves the support rule refused), ``airborne`` (no module touches the
+    terrain now), ``airborne_rounds``, ``deadlock_round`` and ``livelock_round`` (None: never).
 
     ## Arguments
 
@@ -251,7 +253,9 @@ class LatticeParallelEnv(LatticeAgents, ParallelEnv):
     ``split_penalty`` (1.0), ``terminate_on_split`` (False), ``check_connectivity`` (True),
     ``max_cycles`` (500, steps), ``render_mode`` (None, "human", "rgb_array" or "ansi"),
     ``schedule`` ("round", "turns" or "spaced"), ``shield`` ("none" or "local"), ``reward``
-    ("team" or "local"), ``mover_split_penalty`` (0.0), ``width_penalty`` (0.0).
+    ("team" or "local"), ``mover_split_penalty`` (0.0), ``width_penalty`` (0.0), ``support``
+    ("none", the paper's model, or "ground": a move that would leave no module touching the floor or
+    an obstacle is refused at execution and counted in ``refused_moves_total``).
 
     ## Version History
 

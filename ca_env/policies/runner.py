@@ -133,9 +133,13 @@ def speculative_pass(
                 d = 0
                 if s < 0:
                     continue
+            if not K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, s):
+                if s < 0:
+                    continue  # refused by the support rule: the module stays
+                d = 0
+                K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
             acted[b] += 1
             stamp[b, z, gy, gx] = pass_id
-            K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, s)
             if async_conn and d != 0:
                 K.check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack)
             stamp[b, z, pos[b, i, 1] - y0, pos[b, i, 0] - x0[b]] = pass_id
@@ -215,8 +219,12 @@ def remembered_turns(
                 d = 0
                 if ns < 0:
                     continue
+            if not K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, ns):
+                if ns < 0:
+                    continue  # refused by the support rule: the module stays
+                d = 0
+                K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, ns)
             acted[b] += 1
-            K.apply_move(cells, pos, state, stats, x0, y0, b, i, d, ns)
             if async_conn and d != 0:
                 K.check_after_move(cells, pos, x0, y0, stats, b, rnd, wpos, stack)
             n = stats[b, K.S_LOGGED]
@@ -266,6 +274,7 @@ class PolicyRunner:
         log_capacity: int = 0,
         policy_seed: int | None = None,
         seeds: Sequence[int] | None = None,
+        support: str = "none",
     ) -> None:
         self.policy = policy if isinstance(policy, Policy) else make_policy(str(policy))
         if scheduler not in SCHEDULERS:
@@ -281,7 +290,9 @@ class PolicyRunner:
             radius=(reach, reach),
             initial_state=self.policy.initial_state,
             seeds=seeds,
+            support=support,
         )
+        self.support = support
         batch = self.world.batch
         self.rng = np.random.default_rng(seed if policy_seed is None else policy_seed)
         self.rule_names: tuple[str, ...] = getattr(getattr(self.policy, "rules", None), "rule_names", ())
