@@ -47,6 +47,7 @@ IDLE, SENSING, WAITING, LOCKING, ACTING = range(5)
 #: rt.stats keys of the virtual time spent in each phase, summed over modules (IDLE: sleeping)
 PHASE_TIME = ("time_idle", "time_sensing", "time_waiting", "time_locking", "time_acting")
 RESENSE_EVERY = 3  # watch time-outs in a row before a waiting module senses again
+LOCK_ASKS = 3  # a lock request is sent this many times, evenly within lock_timeout
 
 
 def _is_body(category: int) -> bool:
@@ -456,7 +457,12 @@ class Module:
     # -- 4. locks (owner side) -------------------------------------------------------------
     def _on_lock_req(self, msg: tuple) -> None:
         _, src, req, hops = msg
-        if self.holder is None:
+        if self.holder == (src, req):  # asked again (the grant was lost): grant again
+            grant = (P.LOCK_GRANT, self.id, req, self.pos, self.state, self.rt.physics.sense(self.id))
+            self._send(src, grant, hops)
+        elif any(e[0] == src and e[1] == req for e in self.queue):  # asked again while queued
+            return
+        elif self.holder is None:
             self._grant(src, req, hops)
         else:
             self.queue.append((src, req, hops))
@@ -493,12 +499,26 @@ class Module:
         j = self.lockset[self.idx]
         if self.idx == 0:  # no lease of this turn can have started before its first request
             self.lease_from = self.rt.loop.now
+        self._ask_lock(j)
+        self.rt.loop.call_later(self.rt.cfg.lock_timeout, self._lock_timeout, self.req, self.idx)
+        for k in range(1, LOCK_ASKS):  # ask again in between: a lost request or grant costs a
+            # fraction of the time-out, not the turn (a request is idempotent at its owner)
+            when = k * self.rt.cfg.lock_timeout / LOCK_ASKS
+            self.rt.loop.call_later(when, self._ask_lock_again, self.req, self.idx)
+
+    def _ask_lock(self, j: int) -> None:
         hops = self.reports[j][4] if j in self.reports else self._hops(self.places[j])
         self._send(j, (P.LOCK_REQ, self.id, self.req, hops), hops)
-        self.rt.loop.call_later(self.rt.cfg.lock_timeout, self._lock_timeout, self.req, self.idx)
+
+    def _ask_lock_again(self, req: int, idx: int) -> None:
+        if self.phase == LOCKING and req == self.req and self.idx == idx:
+            self.rt.stats["lock_asks_again"] += 1
+            self._ask_lock(self.lockset[idx])
 
     def _on_lock_grant(self, msg: tuple) -> None:
         _, src, req, xy, state, sensed = msg
+        if req == self.req and src in self.granted:  # a second grant of a request asked again
+            return
         if self.phase != LOCKING or req != self.req or self.lockset[self.idx] != src:
             # a grant for an abandoned request: hand it straight back
             self._send(src, (P.UNLOCK, self.id, req), self._hops(xy))
@@ -658,8 +678,15 @@ class Module:
             self._moved(self.rt.physics.pos[self.id] != self.pos)
 
     def _moved(self, ok: bool) -> None:
+        """The act is over: on a move, the turn counts; otherwise (the pivot refused, the act
+        timed out on a lost message) the try is given up and retried, never counted as a turn
+        without its move (that dropped a matched move, and split the robot at 5% loss)."""
         rt = self.rt
         rule = rt.rules.rules[self.rule]
+        if not ok:
+            self._release_all()
+            self._finish(aborted=True)
+            return
         if ok:  # odometry: where the move it made takes it (no encoder read to wait for)
             dx, dy = STEP[rule.move]
             self.pos = (self.pos[0] + dx, self.pos[1] + dy)

@@ -33,6 +33,7 @@ STAT_KEYS = (
     "aborted_turns",
     "stuck_turns",
     "late_acts",
+    "lock_asks_again",
     "noop_turns",
     *PHASE_TIME,
 )
