@@ -15,7 +15,8 @@ A turn (``docs/runtime.md`` has the diagram):
 3. **match** the rule set on the view it was told; no match ends the turn.
 4. **lock** every module of the window (itself included) in increasing id order, each
    ``LOCK_GRANT`` a lease that carries the owner's current state; re-match on the locked
-   view (a module seen but not locked aborts the turn).
+   view (a module seen but not locked aborts the turn). A request not answered is sent again
+   twice within the lock time-out (idempotent at its owner).
 5. **act** -- a corner move asks the pivot (``HELP_REQ``), which actuates through the physics;
    a slide asks the two surface modules (``SUPPORT_REQ``) and then slides; a state change just
    happens (its neighbours are locked, so none reads it half-way).
