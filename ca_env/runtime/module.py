@@ -106,6 +106,8 @@ class Module:
         "crashed",
         "aborts",
         "blocked_by_dead",
+        "dead_near",
+        "known_dead",
         "behind",
         "watch_misses",
         "t_phase",
@@ -137,6 +139,8 @@ class Module:
         self.crashed = False
         self.aborts = 0  # tries blocked by a dead module since the last counted turn
         self.blocked_by_dead = False  # whether the last _owners None was a body cut off by the dead
+        self.dead_near = False  # whether this try's view holds a dead module
+        self.known_dead: dict[tuple[int, int], int] = {}  # place -> id of the dead it knows of
         self.behind: set[int] = set()  # watched because they had done fewer turns (not lost reports)
         self.watch_misses = 0  # watch time-outs in a row of this wait
         self.t_phase = 0.0  # when the current phase began (for the PHASE_TIME stats)
@@ -202,7 +206,8 @@ class Module:
     def _start_sense(self) -> None:
         self.q += 1
         self._enter(SENSING)
-        self.reports = {self.id: (self.pos, self.state, self.turns, self.rt.physics.sense(self.id), 0)}
+        own = (self.pos, self.state, self.turns, self.rt.physics.sense(self.id), 0, self.known_dead)
+        self.reports = {self.id: own}
         if self.rt.cfg.flood == "hops":
             self.last_seen[self.id] = self.q
             self._forward(self.id, self.q, self.pos, 0, -1)
@@ -225,7 +230,7 @@ class Module:
         reports = self.reports
         for m, d in zip(flood.ids[:n].tolist(), flood.depths[:n].tolist(), strict=True):
             other = modules[m]
-            reports[m] = (other.pos, other.state, other.turns, sense(m), d)
+            reports[m] = (other.pos, other.state, other.turns, sense(m), d, other.known_dead)
         loop.count(P.SENSE, sent)
         loop.count(P.REPORT, returned)
         loop.lost += lost
@@ -237,14 +242,14 @@ class Module:
         self.last_seen[origin] = q
         if self._in_window(oxy, *self.pos):  # modules in the relay margin only pass the flood on
             sensed = self.rt.physics.sense(self.id)
-            report = (P.REPORT, self.id, q, self.pos, self.state, self.turns, sensed, hops)
+            report = (P.REPORT, self.id, q, self.pos, self.state, self.turns, sensed, hops, self.known_dead)
             self._send(origin, report, hops)  # relayed back along the way it came
         self._forward(origin, q, oxy, hops, src)
 
     def _on_report(self, msg: tuple) -> None:
-        _, src, q, xy, state, turns, sensed, hops = msg
+        _, src, q, xy, state, turns, sensed, hops, dead = msg
         if self.phase == SENSING and q == self.q:
-            self.reports[src] = (xy, state, turns, sensed, hops)
+            self.reports[src] = (xy, state, turns, sensed, hops, dead)
 
     def _view(self, entries: dict[int, tuple]):
         """``(category_at(dx, dy), ids)`` on what ``entries`` (id -> (xy, state, turns, sensed,
@@ -299,17 +304,22 @@ class Module:
         return category_at, id_at, dead
 
     def _dead(self, entries: dict[int, tuple]) -> dict[tuple[int, int], int]:
-        """Offset -> id of every dead module docked to a module in ``entries``: the connector
-        says so (``Physics.sense``), no time-out involved."""
+        """Offset -> id of every dead module this module knows of: docked to a module in
+        ``entries`` (the connector says so, ``Physics.sense``; no time-out involved), or known
+        to one of them or to itself before. A dead module never moves or revives, so what is
+        known of it stays true: it is remembered (``known_dead``) and passed on in reports, and
+        a dead body left behind with no module docked to it is still known for what it is."""
         x0, y0 = self.pos
-        out: dict[tuple[int, int], int] = {}
+        known = self.known_dead
         for e in entries.values():
             sensed = e[3]
             if 0 in sensed[12:16]:
                 for f, (fx, fy) in enumerate(FACES):
                     if sensed[12 + f] == 0:
-                        out[(e[0][0] + fx - x0, e[0][1] + fy - y0)] = sensed[8 + f]
-        return out
+                        known[(e[0][0] + fx, e[0][1] + fy)] = sensed[8 + f]
+            if e[5] and e[5] is not known:
+                known.update(e[5])
+        return {(x - x0, y - y0): j for (x, y), j in known.items()}
 
     def _to_watch(self) -> dict[int, tuple[int, int]]:
         """Who this turn must hear from before it may run (id -> place): every module of the
@@ -364,6 +374,7 @@ class Module:
                 return
         # -- 3. match
         category_at, id_at, dead = self._view(self.reports)
+        self.dead_near = bool(dead)
         k = match_first(rt.compiled, category_at)
         if k < 0 or (rt.rules.rules[k].move == 0 and rt.rules.rules[k].set_state < 0):
             rt.stats["noop_turns"] += 1
@@ -417,7 +428,8 @@ class Module:
     def _tick(self, to: int, q: int, hops: int) -> None:
         """``TICK``: my turn count and my report (what a lost ``REPORT`` would have said)."""
         sensed = self.rt.physics.sense(self.id)
-        self._send(to, (P.TICK, self.id, q, self.pos, self.state, self.turns, sensed, hops), hops)
+        tick = (P.TICK, self.id, q, self.pos, self.state, self.turns, sensed, hops, self.known_dead)
+        self._send(to, tick, hops)
 
     def _on_watch(self, msg: tuple) -> None:
         _, src, q, wanted, hops = msg
@@ -427,9 +439,9 @@ class Module:
             self.watchers.append((src, q, wanted, hops))
 
     def _on_tick(self, msg: tuple) -> None:
-        _, src, q, xy, state, turns, sensed, hops = msg
+        _, src, q, xy, state, turns, sensed, hops, dead = msg
         if self.phase == WAITING and q == self.q and src in self.pending_watch:
-            self.reports[src] = (xy, state, turns, sensed, hops)
+            self.reports[src] = (xy, state, turns, sensed, hops, dead)
             self.pending_watch.discard(src)
             if not self.pending_watch:
                 self.watch_misses = 0
@@ -550,8 +562,9 @@ class Module:
         merged = {j: e for j, e in self.reports.items() if j not in self.granted}
         moved_away = {xy for xy, _s, _sn in self.granted.values()}
         merged = {j: e for j, e in merged.items() if e[0] not in moved_away}
-        merged.update({j: (xy, st, 0, sn, 0) for j, (xy, st, sn) in self.granted.items()})
+        merged.update({j: (xy, st, 0, sn, 0, {}) for j, (xy, st, sn) in self.granted.items()})
         category_at, id_at, dead = self._view(merged)
+        self.dead_near = bool(dead)
         need = self._owners(self.rule, category_at, id_at, dead)
         if need is None or not need <= set(self.granted):
             rt.stats["intruders"] += 1  # the neighbourhood changed before it was locked
@@ -702,16 +715,17 @@ class Module:
     def _finish(self, aborted: bool = False, by_dead: bool = False) -> None:
         """End the turn. An aborted try is retried after a back-off. A try blocked by a dead
         module (``by_dead``: its pivot is dead, or a body it must lock is cut off behind a dead
-        one) that is the ``stuck_after``-th such in a row instead counts as a turn in which the
-        module did nothing: the core's reading of a rule whose move cannot be made (a move
-        refused as illegal does nothing), so its neighbours are never passed over. A try given
-        up for any other reason (a lost message, a lock held, an intruder) is only retried: a
-        matched rule is never dropped on a time-out (dropping them split robots under loss)."""
+        one), or any try given up with a dead module in its view, that is the
+        ``stuck_after``-th such counts instead as a turn in which the module did nothing: the
+        core's reading of a rule whose move cannot be made (a move refused as illegal does
+        nothing), so its neighbours are never passed over. With no dead module in view (every
+        try of a run without crashes) a given-up try is only retried: a matched rule is never
+        dropped on a time-out (dropping them split robots under loss)."""
         rt = self.rt
         self._enter(IDLE)
         if aborted:
             rt.stats["aborted_turns"] += 1
-            self.aborts += by_dead
+            self.aborts += by_dead or self.dead_near
             if self.aborts < rt.cfg.stuck_after:
                 rt.next_wake(self, backoff=True)
                 return

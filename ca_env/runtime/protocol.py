@@ -4,9 +4,10 @@ A message is a tuple ``(kind, sender, payload...)`` so the event loop stays chea
 
 * ``SENSE (origin, query, origin_xy, hops)`` -- flood over face neighbours inside the origin's
   window: "tell me who you are". Each receiver answers with ``REPORT`` and forwards once.
-* ``REPORT (query, id, xy, state, turns, sensed, hops)`` -- a module's own state and its
-  8-cell sensing, relayed back to the origin (``hops`` messages).
-* ``WATCH (turns)`` / ``TICK (xy, state, turns, sensed)`` -- the local synchronizer: "tell me
+* ``REPORT (query, id, xy, state, turns, sensed, hops, known_dead)`` -- a module's own state,
+  its sensing (8 cells, 4 face connectors and whether each docked module is powered) and the
+  dead modules it knows of, relayed back to the origin (``hops`` messages).
+* ``WATCH (turns)`` / ``TICK (xy, state, turns, sensed, known_dead)`` -- the local synchronizer: "tell me
   when you have done ``turns`` turns"; answered when it is true, with what a ``REPORT`` says (a
   WATCH also stands in for a lost report).
 * ``LOCK_REQ (request)`` / ``LOCK_GRANT (request, xy, state, sensed)`` / ``UNLOCK (request)``
