@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -56,9 +57,10 @@ def test_short_search_writes_a_checked_rule_file(tmp_path):
 
 
 def test_board_fitness_is_the_board_cell_score(tmp_path):
-    """--tasks scores a candidate with the board's own evaluate + cell score, on seeds it names."""
+    """--tasks scores a candidate with the board's own evaluate + run score (suite v2's law), on
+    seeds it names."""
     from ca_env.bench.protocol import evaluate
-    from ca_env.bench.scoring import score_metrics
+    from ca_env.bench.scoring import run_score
     from ca_env.bench.suite import get_suite
 
     cfg = evolve.Config(tasks="flat-3x2,bumps-h1", task_seeds="100", looks=2, out=str(tmp_path / "b.rules"))
@@ -67,12 +69,28 @@ def test_board_fitness_is_the_board_cell_score(tmp_path):
     moves = evolve.crop_table(evolve.EIGHT_3X3, allowed)
     worst, mean, per_task, visited = fitness(moves)
     policy = RulePolicy(evolve.rules_of(moves, "candidate")[1])
-    tasks = {t.name: t for t in get_suite("v1").tasks}
-    want = {n: score_metrics(evaluate(policy, tasks[n], 100).metrics, tasks[n].v_ref, tasks[n].pass_x is not None)
-            for n in ("flat-3x2", "bumps-h1")}  # fmt: skip
+    tasks = {t.name: t for t in get_suite("v2").tasks}
+    want = {
+        n: run_score(evaluate(policy, tasks[n], 100).metrics.as_dict(), tasks[n])
+        for n in ("flat-3x2", "bumps-h1")
+    }
     assert per_task == want
     assert worst == min(want.values()) and mean == np.mean(list(want.values()))
     assert len(visited) > 0 and all(0 <= c < 3**8 for c in visited)
+
+
+def test_board_fitness_tunes_on_the_train_split_only(tmp_path):
+    """Suite v2's test split is held out: --tasks may not name it unless told to."""
+    from ca_env.bench.suite import get_suite
+
+    with pytest.raises(ValueError, match="test split"):
+        evolve.BoardFitness(evolve.Config(tasks="flat-8x4", out=str(tmp_path / "x.rules")))
+    fitness = evolve.BoardFitness(evolve.Config(tasks="train", out=str(tmp_path / "x.rules")))
+    assert [t.name for t in fitness.tasks] == [t.name for t in get_suite("v2").split("train")]
+    allowed = evolve.BoardFitness(
+        evolve.Config(tasks="flat-8x4", allow_test_tasks=True, out=str(tmp_path / "x.rules"))
+    )
+    assert [t.name for t in allowed.tasks] == ["flat-8x4"]
 
 
 def test_search_on_board_tasks_with_the_eight_crop(tmp_path):
@@ -136,14 +154,14 @@ def test_the_shield_keeps_every_two_state_candidate_split_free(tmp_path):
 def test_a_two_state_seed_plays_as_its_rule_set_on_the_board(tmp_path):
     """twentytwo, tabulated and shielded, scores what the board gives twentytwo on that cell."""
     from ca_env.bench.protocol import evaluate
-    from ca_env.bench.scoring import score_metrics
+    from ca_env.bench.scoring import run_score
 
     _, fitness, two = _two_state(tmp_path)
     table = two.seed(load_rules("twentytwo"))
     assert 0 < len(table.entries) < 2 * 4**8
     _, mean, per_task, visited = fitness(table)
     task = fitness.tasks[0]
-    want = score_metrics(evaluate(RulePolicy(load_rules("twentytwo")), task, 100).metrics, task.v_ref, False)
+    want = run_score(evaluate(RulePolicy(load_rules("twentytwo")), task, 100).metrics.as_dict(), task)
     assert per_task == {"flat-3x2": want}
     assert len(visited) and visited.max() < 2 * 4**8
 

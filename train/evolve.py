@@ -171,10 +171,16 @@ class Config:
     init_eight: bool = False
     """also seed the population with the 8-rule set's 3x3 crop (EIGHT_3X3), shielded"""
     tasks: str = ""
-    """benchmark (suite v1) task names, comma separated: when given, the fitness is the board's
-    own cell score (``ca_env.bench``: progress, passing, splits) on these tasks over
-    --task-seeds, ranked by its mean, then its minimum (--shapes, --rounds, --steady and --select
-    then do not apply)"""
+    """benchmark task names of --suite, comma separated (``train`` for every task of suite v2's
+    train split): when given, the fitness is the board's own run score under the suite's law (v2:
+    a run that splits or leaves the ground fails) on these tasks over --task-seeds, ranked by its
+    mean, then its minimum (--shapes, --rounds, --steady and --select then do not apply)"""
+    suite: str = "v2"
+    """the benchmark suite of --tasks: v2 (its train split only, unless --allow-test-tasks) or v1
+    (the suite the shipped evolved-twostate-s1 was evolved on, with v1's score)"""
+    allow_test_tasks: bool = False
+    """let --tasks name tasks of suite v2's test split (the board's headline is computed on them:
+    a table tuned on them is not scored on held-out tasks any more)"""
     task_seeds: str = "100,101"
     """seeds of the --tasks evaluations (the board plays seeds 0-9: these are others)"""
     states: int = 1
@@ -277,18 +283,27 @@ def velocities(
 
 
 class BoardFitness:
-    """The board's cell score of a candidate on suite-v1 tasks (``--tasks``), over seeds the
+    """The board's run score of a candidate on tasks of ``--suite`` (``--tasks``), over seeds the
     board does not play; the windows visited come from a quarter-length run of each task."""
 
     def __init__(self, cfg: Config) -> None:
         from ca_env.bench.suite import get_suite
 
         self.cfg = cfg
+        suite = get_suite(cfg.suite)
         names = [t.strip() for t in cfg.tasks.split(",") if t.strip()]
-        by_name = {t.name: t for t in get_suite("v1").tasks}
+        if names == ["train"]:
+            names = [t.name for t in suite.split("train")]
+        by_name = {t.name: t for t in suite.tasks}
         unknown = [n for n in names if n not in by_name]
         if unknown:
-            raise ValueError(f"--tasks: not suite-v1 tasks: {', '.join(unknown)}")
+            raise ValueError(f"--tasks: not suite-{cfg.suite} tasks: {', '.join(unknown)}")
+        held_out = [n for n in names if by_name[n].split == "test"]
+        if held_out and not cfg.allow_test_tasks:
+            raise ValueError(
+                f"--tasks: {', '.join(held_out)} belong to suite {cfg.suite}'s test split, which the board's "
+                "headline is computed on; tune on the train split (--tasks train) or pass --allow-test-tasks"
+            )
         self.tasks = [by_name[n] for n in names]
         self.seeds = [int(x) for x in cfg.task_seeds.split(",") if x.strip()]
         self.shapes = names
@@ -301,7 +316,7 @@ class BoardFitness:
         """(min cell score, mean cell score, mean score per task, table entries visited) of a
         stateless table (moves) or a two-state :class:`~ca_env.policies.table.StateTable`."""
         from ca_env.bench.protocol import evaluate_seeds
-        from ca_env.bench.scoring import score_metrics
+        from ca_env.bench.scoring import run_score
         from ca_env.policies.rulesets import RulePolicy
 
         self.evaluations += 1
@@ -314,7 +329,7 @@ class BoardFitness:
         cells, per_task, visited = [], {}, []
         for task in self.tasks:
             evs = evaluate_seeds(policy, task, self.seeds)
-            scores = [score_metrics(e.metrics, task.v_ref, task.pass_x is not None) for e in evs]
+            scores = [run_score(e.metrics.as_dict(), task) for e in evs]
             cells += scores
             per_task[task.name] = float(np.mean(scores))
             self.module_updates += evs[0].metrics.modules * task.rounds * len(self.seeds)

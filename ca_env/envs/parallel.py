@@ -102,6 +102,7 @@ class LatticeAgents:
         reward: str = "team",
         mover_split_penalty: float = 0.0,
         width_penalty: float = 0.0,
+        support: str = "none",
     ) -> None:
         self.config = EnvConfig(
             shape=shape,
@@ -118,6 +119,7 @@ class LatticeAgents:
             reward=reward,
             mover_split_penalty=mover_split_penalty,
             width_penalty=width_penalty,
+            support=support,
         ).validated()
         if int(max_cycles) < 1:
             raise ValueError(f"max_cycles must be >= 1, got {max_cycles}")

@@ -63,6 +63,34 @@ def load_genome(name_or_path: str) -> Genome:
     return parse_genome(Path(name_or_path).read_text(encoding="utf-8"))
 
 
+def courses_of_tasks(names: str, seeds: int = 8, allow_test: bool = False) -> list[Course]:
+    """Screening courses from suite v2 tasks: ``train`` (its train split) or task names; each
+    task's robot, terrain and rounds, its obstacle's ``pass_x`` as the goal. A task of the test
+    split (the board's held-out headline) is refused unless ``allow_test``."""
+    from ca_env.bench.suite import get_suite
+
+    suite = get_suite("v2")
+    chosen = suite.split("train") if names == "train" else tuple(suite.task(n) for n in _split(names))
+    held = [t.name for t in chosen if t.split == "test"]
+    if held and not allow_test:
+        raise ValueError(
+            f"--tasks: {', '.join(held)} belong to suite v2's test split (held out for the board's "
+            "headline); search on the train split (--tasks train) or pass --allow-test-tasks"
+        )
+    return [
+        Course(shape=t.shape, terrain=t.resolved_terrain(), rounds=t.rounds, seeds=seeds, goal=t.pass_x)
+        for t in chosen
+    ]
+
+
+def held_out_tasks(courses: list[Course]) -> list[str]:
+    """The suite v2 test-split tasks (same robot and terrain) among these courses."""
+    from ca_env.bench.suite import get_suite
+
+    held = {(t.shape, t.resolved_terrain()): t.name for t in get_suite("v2").split("test")}
+    return [held[(c.shape, c.terrain)] for c in courses if (c.shape, c.terrain) in held]
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "search",
@@ -73,8 +101,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--course",
         action="append",
-        required=True,
-        help="SHAPE@TERRAIN[@rounds=R][@seeds=S][@scheduler=X][@goal=auto|X][@extent=1][@minvel=V] (repeatable)",
+        default=[],
+        help="SHAPE@TERRAIN[@rounds=R][@seeds=S][@scheduler=X][@goal=auto|X][@extent=1][@minvel=V] "
+        "(repeatable; default: the tasks of suite v2's train split, see --tasks)",
+    )
+    p.add_argument(
+        "--tasks",
+        default=None,
+        help="courses from benchmark tasks: 'train' (suite v2's train split, the default when no "
+        "--course is given) or task names, comma-separated",
+    )
+    p.add_argument(
+        "--allow-test-tasks",
+        action="store_true",
+        help="let a course be a task of suite v2's test split (the board's held-out headline)",
     )
     p.add_argument("--verify", action="append", default=[], help="SHAPE@TERRAIN[@SCHEDULER] (repeatable)")
     p.add_argument("--rounds", type=int, default=400, help="default rounds of a course")
@@ -110,6 +150,15 @@ def cmd_search(args: argparse.Namespace) -> int:
     base = load_genome(args.rules)
     defaults = {"rounds": args.rounds, "seeds": args.seeds}
     courses = [Course.parse(c, **defaults) for c in args.course]
+    held = held_out_tasks(courses)
+    if held and not args.quiet:
+        print(
+            f"ca-env search: note: course(s) {', '.join(held)} are tasks of suite v2's test split (the "
+            "board's held-out headline): a rule set tuned on them is not scored on held-out tasks",
+            file=sys.stderr,
+        )
+    if args.tasks is not None or not courses:
+        courses += courses_of_tasks(args.tasks or "train", seeds=args.seeds, allow_test=args.allow_test_tasks)
     cases = [VerifyCase.parse(v) for v in args.verify]
     cols, _, rows = args.window.partition("x")
     pool: tuple[RuleBlock, ...] = load_genome(args.pool).rules if args.pool else ()

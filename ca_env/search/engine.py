@@ -36,7 +36,8 @@ ALL_MOVES = ("N", "NE", "E", "SE", "S", "SW", "W", "NW")
 class Course:
     """A screening course: ``seeds`` worlds of ``shape`` on ``terrain`` for ``rounds`` rounds.
 
-    Success means: one piece, no deadlock, and (when ``goal`` is set) every module at
+    Success means: one piece, never airborne (a round ending with no module touching the terrain
+    fails like a split), no deadlock, and (when ``goal`` is set) every module at
     ``x >= goal`` at the end; with ``extent`` the final bounding box must also be at most
     ``W + 2`` wide and at least ``H - 1`` high (the robot regained its shape); with ``minvel``
     the mean velocity of its worlds must be at least that (a speed requirement)."""
@@ -160,11 +161,14 @@ def screen(rules: RuleSet, courses: Sequence[Course], weights: Weights) -> Evalu
         )
         sim.run(c.rounds)
         shp = parse_shape(c.shape)
-        splits = deadlocks = missed = bad_extent = 0
+        splits = deadlocks = missed = bad_extent = airborne = 0
         vel = 0.0
         for b in range(c.seeds):
             s = sim.summary(b)
-            split = s.disconnected_round is not None
+            # a round ended with no module touching the terrain fails like a split (the v2 score)
+            air = s.airborne_rounds > 0
+            airborne += air
+            split = s.disconnected_round is not None or air
             dead = s.deadlock_round is not None
             splits += split
             deadlocks += dead
@@ -190,6 +194,7 @@ def screen(rules: RuleSet, courses: Sequence[Course], weights: Weights) -> Evalu
                 "course": _course_name(c),
                 "seeds": n,
                 "splits": splits,
+                "airborne": airborne,
                 "deadlocks": deadlocks,
                 "missed_goal": missed,
                 "bad_extent": bad_extent,

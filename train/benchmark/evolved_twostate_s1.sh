@@ -12,7 +12,7 @@ export OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1
 PY=${PY:-.venv/bin/python}
 $PY train/evolve.py --states 2 \
     --tasks flat-3x2,flat-6x3,flat-10x5,flat-20x10,bumps-h1,bumps-h2,bumps-h3,bumps-h4,wall-h5,layers-6x3x3 \
-    --task-seeds 100,101 --init rules/twentytwo.rules,baselines/learned/evolved-steady-s2.rules --init-eight \
+    --suite v1 --task-seeds 100,101 --init rules/twentytwo.rules,baselines/learned/evolved-steady-s2.rules --init-eight \
     --looks 20 --time-budget-s 1200 --generations 100000 --seed 1 --out runs/evolve/evolved-twostate-s1.rules
 cp runs/evolve/evolved-twostate-s1.rules baselines/learned/evolved-twostate-s1.rules
 cp runs/evolve/evolved-twostate-s1.json baselines/learned/evolved-twostate-s1.json
