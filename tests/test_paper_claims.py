@@ -8,8 +8,9 @@ split and deadlocks, still connected, at height h; on flat ground it moves like 
 
 Where the simulator goes beyond or against that text, a test below documents what it does
 (``test_rulesmd_eight_rule_pits_split_narrow_robots``, ``test_eight_rule_crosses_pits_deeper_than_h``).
-``eight`` is the searched 8-rule set (rules/eight.rules), which keeps the claims on pits too;
-``eight_rulesmd`` is rules.md's reconstruction, kept for the record of where it disagrees.
+``eight`` (rules/eight.rules) has rules.md's reconstruction's rules (``eight_rulesmd`` is the same
+set under its record name): it complies with the terrain and splits robots 3-5 wide over some
+pits; tests/test_eight.py checks each of its claims on courses no search used.
 """
 
 from __future__ import annotations
@@ -191,19 +192,12 @@ def test_rulesmd_eight_rule_pits_split_narrow_robots(shape: str, pit: str) -> No
     """DISAGREES with rules.md ("crosses ... pits ... of height up to h-1 without a split"): with
     the reconstruction's 8-rule set a narrow robot (3-5 wide) splits in every run on a pit of
     depth <= h-1 that is 2-3 wide (robots 6+ wide crossed every pit tried). Kept as documented
-    behaviour of ``eight_rulesmd``; the shipped ``eight`` crosses them (next test)."""
+    behaviour of ``eight_rulesmd`` (and ``eight``, the same rules: tests/test_eight.py states the
+    pit limit)."""
     width = int(shape.split("x")[0])
     spec = f"pits:x={width + 3},{pit},gap=5,n=2"
     sim = run("eight_rulesmd", shape, spec, batch=16, rounds=300 + 100 * width)
     assert all(s.disconnected_round is not None for s in sim.summaries())
-
-
-@pytest.mark.parametrize(("shape", "pit"), NARROW_PITS)
-def test_eight_rule_set_crosses_the_pits_the_reconstruction_splits_on(shape: str, pit: str) -> None:
-    width = int(shape.split("x")[0])
-    spec = f"pits:x={width + 3},{pit},gap=5,n=2"
-    sim = run("eight", shape, spec, batch=16, rounds=300 + 100 * width)
-    assert_no_split_and_across(sim, spec, width + 3 + 20)
 
 
 @pytest.mark.parametrize("shape", ["3x2", "6x3", "10x5", "4x3x2"])

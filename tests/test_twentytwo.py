@@ -4,6 +4,7 @@ neighbourhood, and its claims (climbs walls up to 2h, never splits) checked over
 from __future__ import annotations
 
 import itertools
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -180,3 +181,112 @@ def test_every_rule_of_twentytwo_is_necessary(check, name):
     rules = smaller.compile()
     assert rules is not None and len(rules.rules) == 17
     assert _fails(rules, check), f"{name} removed: {check} still passes"
+
+
+# -- issue 27: the paper's claims for the two-state set, measured round by round ---------------------
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "rules" / "tools"))
+from compliance import track  # noqa: E402
+from twentytwo_claims import run_case  # noqa: E402
+
+#: rounds within which the robot must be back in shape after it is wholly past an obstacle
+SHAPE_ROUNDS = 200
+TALL_CASES = [
+    (w, h, f"{kind}:x={w + 3},h={k * h}" + (",w=2" if kind == "wall" else ""))
+    for w, h in [(4, 3), (6, 4), (10, 5)]
+    for kind in ("wall", "step")
+    for k in (2, 3)
+]
+#: the same for ``make test``: the 10x5 cases run only with the slow tests
+FAST_TALL_CASES = [pytest.param(*c, marks=pytest.mark.slow) if c[0] == 10 else c for c in TALL_CASES]
+    for kind in ("wall", "step")
+    for k in (2, 3)
+]
+
+
+def test_header_states_the_real_count():
+    """The file's header says how many rules it has (the paper's 22 is not met: 18)."""
+    text = TWENTYTWO_FILE.read_text(encoding="utf-8")
+    n = len(load_rules("twentytwo").rules)
+    assert n == 18 and "18 rules" in text.splitlines()[0]
+
+
+def test_only_active_modules_move():
+    """Every moving rule tests ``when active``; and in a run over a wall, every logged move was
+    made by a module that was active just before (inactive modules are the structure)."""
+    rs = load_rules("twentytwo")
+    for r in rs.rules:
+        if r.move:
+            assert r.cells[(0, 0)] == frozenset({ACTIVE}), r.name
+    sim = Simulator(rs, shape="6x4", terrain="wall:x=9,h=8,w=2", batch=4, seed=9, log_capacity=20_000)
+    states = []
+    for _ in range(300):
+        states.append(sim.world.state.copy())
+        sim.run(1)
+    moving = {i for i, r in enumerate(rs.rules) if r.move}
+    for b in range(4):
+        log = sim.logged_moves(b)
+        assert log.shape[0] < 20_000
+        for rnd, _step, module, rule in log:
+            if int(rule) in moving:
+                # the module's state at the start of that round (a module moves at most once a round)
+                assert states[int(rnd) - 1][b, int(module)] == 1, (b, rnd, module)
+
+
+@pytest.mark.parametrize("width,height,terrain", FAST_TALL_CASES)
+def test_climbs_walls_and_steps_up_to_three_times_its_height(width, height, terrain):
+    """Walls and steps of height 2h and 3h: no split, no deadlock, no livelock, across."""
+    top = int(terrain.split("h=")[1].split(",")[0])
+    rounds = 40 * width * height + 60 * top
+    east = width + 3 + (1 if terrain.startswith("wall") else 0)
+    r = run_case(load_rules("twentytwo"), width, height, terrain, east, 16, 11, rounds, SHAPE_ROUNDS)
+    assert r["split"] == r["deadlock"] == r["livelock"] == r["missed"] == 0, r
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 27: not met; after a wall the robot stays a tower and after a step a low strip (docs/search.md)",
+)
+@pytest.mark.parametrize("width,height,terrain", [(6, 4, "wall:x=9,h=8,w=2"), (10, 5, "step:x=13,h=10")])
+def test_regains_its_shape_after_each_obstacle(width, height, terrain):
+    """The paper's claim: back to W-2..W+2 wide and H-1..H+1 high within SHAPE_ROUNDS rounds."""
+    east = width + 3 + (1 if terrain.startswith("wall") else 0)
+    r = run_case(
+        load_rules("twentytwo"), width, height, terrain, east, 8, 12, 40 * width * height + 1200, SHAPE_ROUNDS
+    )
+    assert r["in_shape"] == r["worlds"], r
+
+
+@pytest.mark.xfail(
+    strict=True, reason="issue 27: not met; flat 10x5 runs at 0.074 cells/round (docs/search.md)"
+)
+def test_flat_10x5_at_least_0_09():
+    sim = Simulator(load_rules("twentytwo"), shape="10x5", batch=16, seed=13)
+    sim.run(1000)
+    assert np.mean([s.velocity for s in sim.summaries()]) >= 0.09
+
+
+def test_flat_ground_complies_and_never_livelocks():
+    sim = Simulator(load_rules("twentytwo"), shape="6x4", batch=16, seed=14)
+    t = track(sim, 600)
+    assert (t.airborne_rounds == 0).all() and (t.livelock_round < 0).all()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("width,height,terrain", TALL_CASES)
+def test_tall_obstacles_1000_seeds(width, height, terrain):
+    """The same cases over 1,000 seeds (rules/tools/twentytwo_claims.py runs 10,000)."""
+    top = int(terrain.split("h=")[1].split(",")[0])
+    east = width + 3 + (1 if terrain.startswith("wall") else 0)
+    r = run_case(
+        load_rules("twentytwo"),
+        width,
+        height,
+        terrain,
+        east,
+        1000,
+        0,
+        40 * width * height + 60 * top,
+        SHAPE_ROUNDS,
+    )
+    assert r["split"] == r["deadlock"] == r["livelock"] == r["missed"] == 0, r

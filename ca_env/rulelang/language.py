@@ -56,7 +56,7 @@ from ca_env.rulelang.compile import compile_tables
 from ca_env.rulelang.errors import RuleFileError
 
 #: Names of the rule sets shipped in ``rules/``.
-BUILTIN_RULE_SETS = ("five", "eight", "twentytwo", "eight_rulesmd", "twentytwo_without_a5")
+BUILTIN_RULE_SETS = ("five", "eight", "twentytwo", "eight_rulesmd", "twentytwo_without_a5", "eighteen")
 _RESERVED = set("?.O#nX@")
 
 

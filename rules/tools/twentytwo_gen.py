@@ -3,6 +3,11 @@
 
 .venv/bin/python rules/tools/twentytwo_gen.py                  # rules/twentytwo.rules
 .venv/bin/python rules/tools/twentytwo_gen.py --without-a5     # rules/twentytwo_without_a5.rules
+.venv/bin/python rules/tools/twentytwo_gen.py --eighteen       # rules/eighteen.rules (same 18 rules)
+
+``eighteen`` is the same set under a name that says what it is (issue 27: the paper's 22-rule
+claims are not all met, and it has 18 rules); ``twentytwo`` stays, byte for byte the same rules,
+because ``make run``, the leaderboard and the benchmark rows know the set by that name.
 """
 
 from __future__ import annotations
@@ -22,7 +27,9 @@ HEADER = """\
 # cost. A5 (a cap held only from the west wakes up) was read off the end state of the deadlock of
 #   ca-env simulate --rules twentytwo_without_a5 --shape 4x3 --terrain wall:x=6,h=6,w=2 --rounds 400 --seed 716
 # No two rules can match one neighbourhood (exclusive, checked by the loader), so the order of
-# the rules does not matter. Generated: .venv/bin/python rules/tools/twentytwo_gen.py
+# the rules does not matter. Not met (issue 27, docs/search.md): after a wall it stays a tower,
+# after a step a low strip, and flat 10x5 runs at 0.074 cells/round (0.09 asked). The same rules
+# ship as rules/eighteen.rules, the honest name. Generated: .venv/bin/python rules/tools/twentytwo_gen.py
 name: twentytwo
 states: inactive=I active=A
 initial: inactive
@@ -216,13 +223,30 @@ def a5_groups() -> list[tuple[str, list[tuple[str, str, dict[str, str], str, str
     return [(title, [*act, A5]), *rest]
 
 
+EIGHTEEN_FIRST_LINE = (
+    "# eighteen.rules: the two-state set in the role of the paper's 22-rule set (Tomita's), designed\n"
+    "# anew; 18 rules (5 activation / 8 moving / 5 inactivation), shipped also as twentytwo.rules.\n"
+)
+
+
 def main(argv: list[str]) -> None:
     without = "--without-a5" in argv
-    paths = [a for a in argv if a != "--without-a5"]
-    path = paths[0] if paths else ("rules/twentytwo_without_a5.rules" if without else "rules/twentytwo.rules")
+    eighteen = "--eighteen" in argv
+    paths = [a for a in argv if a not in ("--without-a5", "--eighteen")]
+    default = "rules/eighteen.rules" if eighteen else "rules/twentytwo.rules"
+    path = paths[0] if paths else ("rules/twentytwo_without_a5.rules" if without else default)
     text = render(GROUPS) if without else render(a5_groups())
     if without:
         text = WITHOUT_A5_HEADER + text[len(HEADER) :]
+    elif eighteen:
+        body = HEADER.split("\n", 1)[1].replace(
+            "twentytwo_gen.py\nname: twentytwo\n", "twentytwo_gen.py --eighteen\nname: eighteen\n"
+        )
+        body = body.replace(
+            "The same rules\n# ship as rules/eighteen.rules, the honest name.",
+            "The same rules\n# ship as rules/twentytwo.rules for the names that use it.",
+        )
+        text = EIGHTEEN_FIRST_LINE + body + text[len(HEADER) :]
     Path(path).write_text(text, encoding="utf-8")
 
 
