@@ -100,6 +100,7 @@ def test_crosses_obstacle_fields_up_to_h_minus_1_and_complies(width: int, height
         assert_crossed(sim, spec, width + 3 + 16)
         assert_complies(t, spec, height)
         for s in sim.summaries():
+            assert s.airborne_rounds == 0, spec  # the simulator's count agrees
             r6 += s.moves_per_rule["R6"]
             r7 += s.moves_per_rule["R7"]
     assert r6 > 0 and r7 > 0, (r6, r7)
@@ -111,6 +112,8 @@ def test_the_flyer_fails_the_compliance_checks() -> None:
     sim = simulate(FLYER, "6x4", "bumps:x=9,h=3,w=1,gap=9,n=2")
     t = track(sim, rounds_for(6, 4), [9, 19])
     assert (t.airborne_rounds > 0).all()
+    # the simulator's own count (issue 23) agrees with the round-by-round tracking
+    assert [s.airborne_rounds for s in sim.summaries()] == t.airborne_rounds.tolist()
     assert t.worst_floor_lag() == -1
     assert all(s.moves_per_rule["R7"] == s.moves_per_rule["R8"] == 0 for s in sim.summaries())
 
@@ -158,9 +161,10 @@ def test_crosses_pits_without_split_from_the_safe_width(width: int, height: int)
         for pit_width in (1, 2, 3, 4):
             spec = f"pits:x={x},d={depth},w={pit_width},gap=5,n=2"
             sim = simulate("eight", f"{width}x{height}", spec, batch=8, seed=105)
-            t = track(sim, rounds_for(width, height))
+            sim.run(rounds_for(width, height))
             assert_crossed(sim, spec, x + 2 * pit_width + 8)
-            assert (t.airborne_rounds == 0).all(), spec
+            # the simulator's airborne count (issue 23; it agrees with the tracker, test above)
+            assert all(s.airborne_rounds == 0 for s in sim.summaries()), spec
 
 
 NARROW_PIT_SPLITS = [("3x2", "d=1,w=2"), ("4x3", "d=2,w=2"), ("5x4", "d=3,w=3")]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import random
+from pathlib import Path
 
 from ca_env.cli import main
 from ca_env.rulelang import load_rules
@@ -138,11 +139,15 @@ def test_a5_repairs_the_seed_716_deadlock() -> None:
 
 
 def test_searched_eight_crosses_a_pit_the_reconstruction_splits_in() -> None:
+    """The pit-split search's set (shipped as ``eight`` until issue 27, now the flyer fixture: it
+    bridges the pit by never stepping down) against the reconstruction (now ``eight`` again)."""
     from ca_env.verify import verify
 
+    flyer = str(Path(__file__).resolve().parent / "data" / "adversarial" / "flyer.rules")
     case = ("3x2", "pits:x=4,d=1,w=2,gap=6,n=1")
     assert verify("eight_rulesmd", *case, max_states=100_000).verdicts["safety"] == "violated"
-    assert verify("eight", *case, max_states=100_000).all_hold
+    assert verify("eight", *case, max_states=100_000).verdicts["safety"] == "violated"
+    assert verify(flyer, *case, max_states=100_000).all_hold
 
 
 def test_minvel_course_fails_a_slow_set_and_counts_in_necessity() -> None:

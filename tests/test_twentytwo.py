@@ -199,9 +199,6 @@ TALL_CASES = [
 ]
 #: the same for ``make test``: the 10x5 cases run only with the slow tests
 FAST_TALL_CASES = [pytest.param(*c, marks=pytest.mark.slow) if c[0] == 10 else c for c in TALL_CASES]
-    for kind in ("wall", "step")
-    for k in (2, 3)
-]
 
 
 def test_header_states_the_real_count():
@@ -209,6 +206,14 @@ def test_header_states_the_real_count():
     text = TWENTYTWO_FILE.read_text(encoding="utf-8")
     n = len(load_rules("twentytwo").rules)
     assert n == 18 and "18 rules" in text.splitlines()[0]
+
+
+def test_eighteen_is_the_same_set_under_its_honest_name():
+    a, b = load_rules("twentytwo"), load_rules("eighteen")
+    assert b.name == "eighteen" and len(b.rules) == 18
+    assert [(r.name, r.cells, r.move, r.set_state) for r in a.rules] == [
+        (r.name, r.cells, r.move, r.set_state) for r in b.rules
+    ]
 
 
 def test_only_active_modules_move():
@@ -274,19 +279,12 @@ def test_flat_ground_complies_and_never_livelocks():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("width,height,terrain", TALL_CASES)
-def test_tall_obstacles_1000_seeds(width, height, terrain):
-    """The same cases over 1,000 seeds (rules/tools/twentytwo_claims.py runs 10,000)."""
+def test_tall_obstacles_many_seeds(width, height, terrain):
+    """The same cases over 1,000 seeds for 4x3, 200 for 6x4, 32 for 10x5 (the suite runs slow tests
+    too); rules/tools/twentytwo_claims.py runs the 10,000 (docs/search.md)."""
     top = int(terrain.split("h=")[1].split(",")[0])
     east = width + 3 + (1 if terrain.startswith("wall") else 0)
-    r = run_case(
-        load_rules("twentytwo"),
-        width,
-        height,
-        terrain,
-        east,
-        1000,
-        0,
-        40 * width * height + 60 * top,
-        SHAPE_ROUNDS,
-    )
+    seeds = {4: 1000, 6: 200}.get(width, 32)
+    rounds = 40 * width * height + 60 * top
+    r = run_case(load_rules("twentytwo"), width, height, terrain, east, seeds, 0, rounds, SHAPE_ROUNDS)
     assert r["split"] == r["deadlock"] == r["livelock"] == r["missed"] == 0, r

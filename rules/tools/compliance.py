@@ -23,9 +23,8 @@ from ca_env.core import kernels as K
 from ca_env.core.simulator import Simulator
 
 #: a world in which no module moved for this many rounds while module states still changed is
-#: livelocked (the A5/R4 toggle of issue 23 changes a state every round and moves nothing; a
-#: walking robot moves some module every round or two, so 100 quiet rounds are far outside it)
-LIVELOCK_ROUNDS = 100
+#: livelocked: the simulator's own constant (issue 23), so both counts agree
+LIVELOCK_ROUNDS = K.LIVELOCK_ROUNDS
 
 FACES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64)
 

@@ -8,7 +8,7 @@ Columns: runs that ever ended a round airborne, the worst floor lag (rounds from
 east of an obstacle to a module there on the ground; "never" if some run never landed), splits,
 deadlocks, runs not across (a module at x <= obstacles' start + 16), and the R6/R7/R8 moves.
 
-    .venv/bin/python rules/tools/eight_claims.py --rules eight,tests/data/adversarial/flyer.rules --seeds 32
+    .venv/bin/python rules/tools/eight_claims.py --rules eight,tests/data/adversarial/flyer.rules --seeds 16
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 For each robot and obstacle, ``--seeds`` worlds (one batched Simulator, seeds 0..S-1 of
 ``--seed``), random round-robin, ``--rounds`` rounds (default 40WH + 60 x height), tracked round by
 round (rules/tools/compliance.py). Columns: worlds that split, deadlocked, livelocked (no move
-for 100 rounds while states change), did not get across (every module east of the obstacle),
+for 50 rounds while states change: the simulator's ``livelock_round``), did not get across (every module east of the obstacle),
 and, of those across, how many regained the shape (W-2..W+2 wide, H-1..H+1 high) within
 ``--shape-rounds`` rounds of being wholly past the obstacle, with the median width x height of
 the box at the end.
@@ -54,7 +54,8 @@ def run_case(rules, w, h, terrain, east, seeds, seed, rounds, shape_rounds, chun
         totals["worlds"] += n
         totals["split"] += sum(s.disconnected_round is not None for s in summaries)
         totals["deadlock"] += sum(s.deadlock_round is not None for s in summaries)
-        totals["livelock"] += int((t.livelock_round >= 0).sum())
+        livelocked = np.array([s.livelock_round is not None for s in summaries])
+        totals["livelock"] += int(livelocked.sum())
         totals["missed"] += int((~across).sum())
         lag = t.shape_lag(w, h, goal)
         totals["in_shape"] += int(((lag >= 0) & (lag <= shape_rounds)).sum())
