@@ -42,9 +42,7 @@ from compliance import Track, track  # noqa: E402
 FLYER = REPO / "tests" / "data" / "adversarial" / "flyer.rules"
 SIZES = [(3, 2), (4, 3), (5, 3), (6, 4), (8, 4), (10, 5)]
 #: the same sizes for ``make test``: the two biggest robots run only with the slow tests
-FAST_SIZES = [
-    pytest.param(w, h, marks=pytest.mark.slow) if w * h >= 32 else (w, h) for w, h in SIZES
-]
+FAST_SIZES = [pytest.param(w, h, marks=pytest.mark.slow) if w * h >= 32 else (w, h) for w, h in SIZES]
 #: robots at least this wide cross every pit up to h-1 deep (and 1-4 wide) without a split
 PIT_SAFE_WIDTH = 6
 
