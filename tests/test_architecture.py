@@ -18,7 +18,7 @@ ALLOWED = {
     "rulelang": {"core"},
     "verify": {"core", "rulelang"},
     "runtime": {"core", "rulelang"},
-    "search": {"core", "rulelang", "verify"},
+    "search": {"core", "rulelang", "verify", "bench"},  # bench: the train split it screens on
     "policies": {"core", "rulelang"},
     "envs": {"core", "rulelang", "policies"},
     "bench": {"core", "rulelang", "policies", "envs"},

@@ -20,6 +20,7 @@ from ca_env.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 V1 = get_suite("v1")
+V2 = get_suite("v2")
 SPACED = "baselines/learned/mppo-spaced-shield-r1"
 
 
@@ -195,7 +196,7 @@ def _committed_board() -> dict:
 
 def test_readme_figures_come_from_the_committed_leaderboard() -> None:
     board = _committed_board()
-    assert board["suite"] == "v1" and board["suite_hash"] == V1.hash
+    assert board["suite"] == "v2" and board["suite_hash"] == V2.hash
     found = {}
     for doc in ("README.md", "baselines/README.md"):
         blocks = read_doc_blocks((REPO / doc).read_text())
@@ -203,6 +204,29 @@ def test_readme_figures_come_from_the_committed_leaderboard() -> None:
             assert body == doc_block(board, name), f"{doc}: block {name} differs from leaderboard.json"
             found[name] = doc
     assert set(found) == set(DOC_BLOCKS)
+
+
+def test_every_stored_failed_run_scores_below_stay() -> None:
+    """On every v2 row of the committed database: a run that split or ended a round airborne
+    scores below what `stay` scores on that task (0), whatever it gained; stay's own rows are 0."""
+    from ca_env.bench.store import ResultStore
+
+    path = REPO / "leaderboard" / "results.sqlite"
+    if not path.is_file():
+        pytest.skip("no committed results")
+    with ResultStore(path, readonly=True) as store:
+        rows = store.rows("v2")
+    assert rows, "the committed database holds no suite v2 rows"
+    failed = 0
+    for r in rows:
+        task = V2.task(r["task"])
+        score = scoring.run_score(r, task)
+        if scoring.failed(r):
+            failed += 1
+            assert score < 0.0, (r["policy"], r["task"], r["seed"])
+        if r["policy"] == "stay":
+            assert score == 0.0
+    assert failed > 0
 
 
 def test_committed_board_shows_each_policy_once_and_its_runners_agree() -> None:
