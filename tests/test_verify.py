@@ -15,8 +15,13 @@ from ca_env.core.simulator import Simulator
 from ca_env.core.terrain import parse_terrain
 from ca_env.core.world import parse_shape
 from ca_env.rulelang import load_rules, parse_rules
-from ca_env.verify import HOLDS, UNKNOWN_BOUND, VIOLATED, Explorer, TerrainZones, verify
+from ca_env.verify import HOLDS, PROPERTIES, UNKNOWN_BOUND, VIOLATED, Explorer, TerrainZones, verify
 from ca_env.verify.graph import find_non_progress_cycle, strongly_connected
+
+
+def _v3(verdicts: dict[str, str]) -> dict[str, str]:
+    """The three verdicts of the paper's claims (grounded and livelock_free are checked apart)."""
+    return {k: verdicts[k] for k in ("safety", "deadlock_free", "progress")}
 
 
 def _connected(cells: set[tuple[int, int]]) -> bool:
@@ -36,9 +41,9 @@ def _connected(cells: set[tuple[int, int]]) -> bool:
 
 @pytest.mark.parametrize(("shape", "states"), [("3x2", 456), ("4x2", 2294), ("3x3", 7663)])
 def test_five_round_robin_is_safe_deadlock_free_and_progressing(shape, states):
-    result = verify("five", shape, "flat", "round-robin")
+    result = verify("five", shape, "flat", "round-robin", reduce=False)
     assert result.complete
-    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
+    assert result.verdicts == {p: HOLDS for p in PROPERTIES}
     assert result.states == states
     assert not result.traces
 
@@ -46,7 +51,7 @@ def test_five_round_robin_is_safe_deadlock_free_and_progressing(shape, states):
 @pytest.mark.slow
 @pytest.mark.parametrize(("shape", "states"), [("4x3", 74219), ("5x3", 750565)])
 def test_five_round_robin_larger(shape, states):
-    result = verify("five", shape, "flat", "round-robin")
+    result = verify("five", shape, "flat", "round-robin", reduce=False)
     assert result.all_hold and result.states == states
 
 
@@ -85,7 +90,7 @@ def test_five_async_splits_at_the_north_east_corner(shape):
 def test_eight_crosses_obstacles_of_height_h_minus_1(terrain):
     result = verify("eight", "3x2", terrain, "round-robin")
     assert result.complete
-    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
+    assert _v3(result.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
 
 
 @pytest.mark.parametrize("terrain", ["step:x=4,h=2", "wall:x=4,h=2,w=1"])
@@ -99,8 +104,9 @@ def test_eight_deadlocks_in_one_piece_at_height_h(terrain):
 
 
 def test_eight_on_flat_ground_equals_five():
-    a = verify("eight", "3x2", "flat", "round-robin")
-    b = verify("five", "3x2", "flat", "round-robin")
+    """The same full graph (the reduced ones differ: the reduction reads the rules' tests)."""
+    a = verify("eight", "3x2", "flat", "round-robin", reduce=False)
+    b = verify("five", "3x2", "flat", "round-robin", reduce=False)
     assert (a.states, a.transitions, a.verdicts) == (b.states, b.transitions, b.verdicts)
 
 
@@ -182,16 +188,20 @@ def test_state_toggling_is_a_zero_livelock():
     rules = parse_rules(_TOGGLE, "toggle.rules")
     for scheduler in ("round-robin", "async"):
         result = verify(rules, "3x2", "flat", scheduler)
-        assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
-        trace = result.traces["progress"]
-        assert trace.cycle_start is not None
-        assert all(s.move == "stay" for s in trace.steps)
+        assert _v3(result.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
+        assert result.verdicts["livelock_free"] == VIOLATED  # nothing moves: a livelock
+        for prop in ("progress", "livelock_free"):
+            trace = result.traces[prop]
+            assert trace.cycle_start is not None
+            assert all(s.move == "stay" for s in trace.steps)
+            assert "livelock" in trace.description
 
 
 def test_westward_walker_fails_progress_with_a_negative_cycle():
     rules = parse_rules(_mirrored_five(), "five-west.rules")
     result = verify(rules, "3x2", "flat", "round-robin")
-    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
+    assert _v3(result.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
+    assert result.verdicts["livelock_free"] == HOLDS  # it moves, westward: not a livelock
     trace = result.traces["progress"]
     cycle = trace.steps[trace.cycle_start :]
     dx = sum({"W": -1, "NW": -1, "SW": -1}.get(s.move, 0) for s in cycle)
@@ -305,7 +315,7 @@ def test_cli_user_errors(capsys, argv, message):
 def test_twentytwo_on_flat_ground_holds_under_round_robin(shape):
     result = verify("twentytwo", shape, "flat", "round-robin")
     assert result.complete and result.exact
-    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
+    assert _v3(result.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
 
 
 @pytest.mark.parametrize("shape", ["3x2", "4x2", "3x3"])
@@ -315,19 +325,20 @@ def test_twentytwo_on_flat_ground_under_async_only_an_unfair_toggle_stops_progre
     round-robin rules out; the set without A5 holds all three."""
     result = verify("twentytwo", shape, "flat", "async")
     assert result.complete and result.exact
-    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
+    assert _v3(result.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
+    assert result.verdicts["livelock_free"] == VIOLATED  # the toggle moves nothing
     trace = result.traces["progress"]
     cycle = trace.steps[trace.cycle_start :]
     assert {s.move for s in cycle} == {"stay"} and len({s.module for s in cycle}) == 1
     assert {s.rule for s in cycle} == {"R1", "A5"}
     without = verify("twentytwo_without_a5", shape, "flat", "async")
-    assert without.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
+    assert _v3(without.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
 
 
 def test_twentytwo_crosses_a_wall_of_the_robots_height_under_round_robin():
     result = verify("twentytwo", "3x2", "wall:x=4,h=2,w=1", "round-robin")
     assert result.complete
-    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
+    assert _v3(result.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": HOLDS}
 
 
 def test_twentytwo_without_a5_deadlocks_in_one_piece_behind_a_wall_one_taller():
@@ -342,7 +353,7 @@ def test_twentytwo_without_a5_deadlocks_in_one_piece_behind_a_wall_one_taller():
 def test_twentytwo_async_livelock_is_a_state_toggle_over_a_step():
     """Without round-robin's fairness one module may flip inactive/active for ever in place."""
     result = verify("twentytwo", "3x2", "step:x=4,h=2", "async")
-    assert result.verdicts == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
+    assert _v3(result.verdicts) == {"safety": HOLDS, "deadlock_free": HOLDS, "progress": VIOLATED}
     trace = result.traces["progress"]
     cycle = trace.steps[trace.cycle_start :]
     assert {s.move for s in cycle} == {"stay"} and len({s.module for s in cycle}) == 1
@@ -361,10 +372,11 @@ _CROSS = [
 ]
 
 
+@pytest.mark.parametrize("reduce", [True, False])
 @pytest.mark.parametrize(("rules", "shape", "terrain", "scheduler"), _CROSS)
-def test_compiled_search_equals_the_reference(rules, shape, terrain, scheduler):
+def test_compiled_search_equals_the_reference(rules, shape, terrain, scheduler, reduce):
     """Same states in the same order, same BFS tree and the same edges, element for element."""
-    explorer = Explorer(load_rules(rules), parse_shape(shape), parse_terrain(terrain), scheduler)
+    explorer = Explorer(load_rules(rules), parse_shape(shape), parse_terrain(terrain), scheduler, reduce)
     fast = explorer.explore()
     ref = explorer.explore(reference=True)
     assert fast.complete and ref.complete
@@ -378,8 +390,10 @@ def test_compiled_search_equals_the_reference(rules, shape, terrain, scheduler):
         "edge_dst",
         "edge_dx",
         "edge_exact",
+        "edge_moved",
     ):
         assert np.array_equal(np.asarray(getattr(fast, name)), np.asarray(getattr(ref, name))), name
+    assert list(fast.airborne_states) == list(ref.airborne_states)
     assert list(fast.split_states) == list(ref.split_states)
     assert list(fast.deadlock_states) == list(ref.deadlock_states)
     assert fast.info["key_bytes"] <= 64

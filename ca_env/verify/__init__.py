@@ -3,8 +3,11 @@
 ``ca-env verify --rules five --shape 4x2 --scheduler round-robin`` explores every state reachable
 from the start block (up to translation, see ``docs/verification.md``) and reports safety (one
 piece), deadlock freedom and progress (no cycle that fails to move east) separately, each with
-the shortest counterexample when it fails. Exit status: 0 all hold, 1 one is violated, 3 none
-violated but one undecided (``--max-states`` reached).
+the shortest counterexample when it fails, and two more: grounded (some module touches the
+terrain in every state) and livelock freedom (no cycle in which states change and nothing
+moves). Round-robin searches use a partial-order reduction (``--no-reduction``: every
+interleaving). Exit status: 0 all hold, 1 one is violated, 3 none violated but one undecided
+(``--max-states`` reached).
 """
 
 from __future__ import annotations
@@ -87,6 +90,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--reference", action="store_true", help="use the slow Python search (the compiled one's cross-check)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
+    p.add_argument(
+        "--no-reduction",
+        action="store_true",
+        help="explore every interleaving (round-robin): no partial-order reduction (same verdicts, "
+        "many more states)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object (with counterexamples)")
     p.add_argument("--trace-gif", metavar="PATH", help="write the first counterexample as a GIF")
     p.add_argument("--quiet", action="store_true", help="verdicts only, no counterexample frames")
@@ -98,7 +107,14 @@ def cmd_verify(args: argparse.Namespace) -> int:
     progress = None if args.no_progress else _Progress()
     try:
         result = verify(
-            args.rules, args.shape, args.terrain, args.scheduler, args.max_states, args.reference, progress
+            args.rules,
+            args.shape,
+            args.terrain,
+            args.scheduler,
+            args.max_states,
+            args.reference,
+            progress,
+            reduce=not args.no_reduction,
         )
     except VerifyError as exc:
         raise VerifyError(str(exc)) from None
@@ -129,7 +145,8 @@ def summary_line(result: VerifyResult) -> str:
         f"{result.rules} on {result.shape} over {result.terrain} ({result.scheduler}): "
         f"{result.states} states, {result.transitions} transitions"
         f"{'' if result.complete else ' (bound reached)'}; "
-        f"safety {v['safety']}, deadlock-free {v['deadlock_free']}, progress {v['progress']}; "
+        f"safety {v['safety']}, deadlock-free {v['deadlock_free']}, progress {v['progress']}, "
+        f"grounded {v['grounded']}, livelock-free {v['livelock_free']}; "
         f"{result.seconds:.2f} s, {result.states_per_second:.0f} states/s, "
         f"{result.bytes_per_state:.0f} bytes/state"
     )

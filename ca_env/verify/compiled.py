@@ -60,7 +60,8 @@ _BATCH = 16
     P_PREFETCH,
     P_WINDOW,
     P_MARGIN,
-) = range(21)
+    P_REDUCE,
+) = range(22)
 
 _U1 = np.uint64(1)
 _HASH_C1 = np.uint64(0xFF51AFD7ED558CCD)
@@ -229,6 +230,19 @@ def _rows_to_modules(row, prm):
     return fld >> cs, (fld >> pb) & ((1 << prm[P_STATE_BITS]) - 1), fld & pb, code
 
 
+@nb.njit(cache=True, inline="always")
+def _add_cat(ex_stamp, ex_bits, q, cat, stamp):
+    """Cell q may take category cat (before the round ends); True when that is new."""
+    if ex_stamp[q] != stamp:
+        ex_stamp[q] = stamp
+        ex_bits[q] = 0
+    bit = np.uint8(1 << cat)
+    if ex_bits[q] & bit:
+        return False
+    ex_bits[q] |= bit
+    return True
+
+
 @nb.njit(cache=True)
 def _connected(grid, start, n, fw, fbits, seen, stamp, stack):
     """Whether the modules (grid values >= MODULE) are one face-connected piece."""
@@ -328,8 +342,12 @@ def _search(
     """Expand states from ctr[2] in index order (split states are skipped) until done or paused.
 
     ctr: [n_states, n_edges, head, expanded, stamp, inexact edges]. flags: bit 0 split, bit 1
-    deadlock. edge_start[u]: index of u's first edge (edges are grouped by source in BFS order);
-    edge_info: ``dx << 1 | exact``. Returns _DONE, _GROW (arrays too small for one more batch),
+    deadlock, bit 2 airborne (no module touches the terrain). edge_start[u]: index of u's first
+    edge (edges are grouped by source in BFS order); edge_info: ``dx << 2 | moved << 1 | exact``.
+
+    ``prm[P_REDUCE]`` (round-robin): the partial-order reduction of ``Explorer.certainly_idle``,
+    the unprocessed modules no rule can fire for before the round ends all processed in one
+    step, computed the same way (a fixpoint over cells within one step of a possible writer). Returns _DONE, _GROW (arrays too small for one more batch),
     _BOUND or _PAUSE.
 
     Rule matching, when the rules' tested cells fit (``prm[P_WINDOW]``): the cells a module's
@@ -394,6 +412,16 @@ def _search(
     b_exact = np.empty(bmax, np.int64)
     b_split = np.empty(bmax, np.int64)
     b_dx = np.empty(bmax, np.int64)
+    b_moved = np.empty(bmax, np.int64)
+    b_air = np.empty(_BATCH, np.int64)  # 1: no module of the batch's state touches the terrain
+    reduce_on = rr and prm[P_REDUCE] != 0
+    ex_stamp = np.zeros(fbits, np.int64)  # ex_bits[q] holds for this state when == mstamp
+    ex_bits = np.zeros(fbits, np.uint8)
+    mstamp = 0
+    inw = np.zeros(n, np.int64)  # 1: module i may fire before the round ends
+    win_all = np.unique(test_off)  # every cell some rule tests (offsets)
+    n_win_all = win_all.shape[0]
+    cfg_air = 0
     b_count = np.empty(_BATCH + 1, np.int64)  # successors of the batch's states: b_count[j]..[j+1]
     b_dead = np.empty(_BATCH, np.int64)  # 1: a round in which no rule fires (no successors)
     tmask = np.uint64(table.shape[0] - 1)
@@ -502,6 +530,12 @@ def _search(
                         if ok:
                             fire_all[i] = k
                             break
+                cfg_air = 1
+                for i in range(n):
+                    c = cells[i]
+                    if grid[c + 1] == 1 or grid[c - 1] == 1 or grid[c + fw] == 1 or grid[c - fw] == 1:
+                        cfg_air = 0  # a face neighbour is floor or obstacle (OBSTACLE == 1)
+                        break
                 for t in range(w):
                     cfg_row[t] = states[cur, t] & ~proc_bits[t]
                 have_cfg = True
@@ -518,9 +552,83 @@ def _search(
                         matched = True
             nb_ += 1
             u += 1
+            b_air[nb_ - 1] = cfg_air
             if rr and n_proc == 0 and not matched:
                 b_dead[nb_ - 1] = 1  # a whole round in which no rule fires
                 continue
+            if reduce_on:
+                # the fixpoint of Explorer.certainly_idle: ex_bits[q] (when ex_stamp[q] ==
+                # mstamp) are the categories cell q may take besides its own before the round
+                # ends; inw[i]: module i may fire
+                mstamp += 1
+                for i in range(n):
+                    inw[i] = 0
+                changed = True
+                first_pass = True
+                while changed:
+                    changed = False
+                    for i in range(n):
+                        if prc[i]:
+                            continue
+                        c = cells[i]
+                        if not (first_pass and fire[i] >= 0):
+                            dirty = False
+                            for j in range(n_win_all):
+                                q = c + win_all[j]
+                                if 0 <= q < fbits and ex_stamp[q] == mstamp:
+                                    dirty = True
+                                    break
+                            if not dirty and fire[i] < 0:
+                                continue  # its window is as now, and no rule matches it now
+                        for k in range(n_rules):
+                            ok = True
+                            for j in range(test_start[k], test_start[k + 1]):
+                                q = c + test_off[j]
+                                if q < 0 or q >= fbits:
+                                    ok = False
+                                    break
+                                pm = np.uint64(1) << np.uint64(grid[q])
+                                if ex_stamp[q] == mstamp:
+                                    pm |= np.uint64(ex_bits[q])
+                                if (test_mask[j] & pm) == 0:
+                                    ok = False
+                                    break
+                            if not ok:
+                                continue
+                            inw[i] = 1
+                            if rule_moves[k] != 0:
+                                st_d = sts[i] if rule_set[k] < 0 else rule_set[k]
+                                changed |= _add_cat(ex_stamp, ex_bits, c, EMPTY, mstamp)
+                                changed |= _add_cat(ex_stamp, ex_bits, c + rule_off[k], MODULE + st_d, mstamp)
+                            elif rule_set[k] >= 0:
+                                changed |= _add_cat(ex_stamp, ex_bits, c, MODULE + rule_set[k], mstamp)
+                    first_pass = False
+                n_idle = 0
+                first = -1
+                for i in range(n):
+                    if not prc[i] and not inw[i]:
+                        n_idle += 1
+                        if first < 0:
+                            first = i
+                if n_idle > 0:  # one step processes every module that idles whatever the order
+                    out = b_rows[ns_]
+                    for t in range(w):
+                        out[t] = states[cur, t]
+                    if n_proc + n_idle == n:
+                        for t in range(w):
+                            out[t] &= ~proc_bits[t]
+                    else:
+                        for i in range(n):
+                            if not prc[i] and not inw[i]:
+                                out[proc_word[i]] |= proc_mask[i]
+                    b_cell[ns_] = cells[first]
+                    b_rule[ns_] = -1
+                    b_exact[ns_] = 1
+                    b_split[ns_] = 0
+                    b_dx[ns_] = 0
+                    b_moved[ns_] = 0
+                    ns_ += 1
+                    continue
             for k in range(n_rules):
                 moves = rule_moves[k] != 0
                 for i in range(n):
@@ -581,6 +689,7 @@ def _search(
                         b_exact[ns_] = exact
                         b_split[ns_] = 1 if split else 0
                         b_dx[ns_] = rule_dx[k]
+                        b_moved[ns_] = 1 if moves else 0
                         ns_ += 1
             if rr:
                 # A module no rule fires for: only its processed bit changes (or, when it is the
@@ -602,6 +711,7 @@ def _search(
                     b_exact[ns_] = 1
                     b_split[ns_] = 0
                     b_dx[ns_] = 0
+                    b_moved[ns_] = 0
                     ns_ += 1
         b_count[nb_] = ns_
         u_end = u
@@ -625,6 +735,8 @@ def _search(
             edge_start[u] = ctr[1]
             done_budget += 1
             ctr[3] += 1
+            if b_air[j]:
+                flags[u] |= 4
             if b_dead[j]:
                 flags[u] |= 2
                 ctr[2] += 1
@@ -648,7 +760,7 @@ def _search(
                     flags[v] = b_split[s]
                 ed = ctr[1]
                 edge_dst[ed] = v
-                edge_info[ed] = (b_dx[s] << 1) | b_exact[s]
+                edge_info[ed] = (b_dx[s] << 2) | (b_moved[s] << 1) | b_exact[s]
                 ctr[5] += 1 - b_exact[s]
                 ctr[1] += 1
             if b_count[j] == b_count[j + 1]:
@@ -734,7 +846,7 @@ class CompiledSpace:
             solid = np.unpackbits(bits, bitorder="little")[: ex.fbits].astype(bool)
             bases[r, solid] = 1  # OBSTACLE
         self.bases = bases
-        self.prm = np.zeros(21, np.int64)
+        self.prm = np.zeros(22, np.int64)
         p = self.prm
         p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = (
             self.n_words,
@@ -749,6 +861,7 @@ class CompiledSpace:
         p[P_PREFETCH] = 1
         p[P_WINDOW] = window
         p[P_MARGIN] = max([abs(o) for o in offs], default=0)
+        p[P_REDUCE] = int(ex.reduce)
 
     @property
     def key_bytes(self) -> int:
@@ -898,7 +1011,7 @@ class CompiledSpace:
             via_rule=via_rule[:ns],
             edge_src=EdgeColumn(ne, lambda idx: np.searchsorted(indptr, idx, side="right") - 1, indptr),
             edge_dst=edge_dst[:ne],
-            edge_dx=EdgeColumn(ne, lambda idx: info[idx] >> 1),
+            edge_dx=EdgeColumn(ne, lambda idx: info[idx] >> 2),
             split_states=np.nonzero(flags[:ns] & 1)[0],
             deadlock_states=np.nonzero(flags[:ns] & 2)[0],
             complete=complete,
@@ -909,8 +1022,10 @@ class CompiledSpace:
             expanded=int(ctr[3]),
             info={"key_bytes": self.key_bytes, "held_bytes": held, "load_seconds": load_seconds},
             edge_indptr=indptr,
-            edge_weight=(info, 1),
+            edge_weight=(info, 2),
             all_exact=int(ctr[5]) == 0,
+            airborne_states=np.nonzero(flags[:ns] & 4)[0],
+            edge_moved=EdgeColumn(ne, lambda idx: (info[idx] >> 1) & 1),
         )
 
 

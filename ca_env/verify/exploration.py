@@ -47,6 +47,10 @@ class Exploration:
     edge_indptr: Any = None  # a numpy int64 array, or None
     edge_weight: tuple | None = None
     all_exact: bool | None = None  # every edge exact (None: look at edge_exact)
+    # unsplit states expanded in which no module touches the terrain (BFS order)
+    airborne_states: Sequence[int] = ()
+    # 1 for an edge whose rule moves a module (0: a state change or idle turn); per edge
+    edge_moved: Sequence[int] = ()
 
     @property
     def num_states(self) -> int:

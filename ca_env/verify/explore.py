@@ -108,13 +108,17 @@ class TerrainZones:
 class Explorer:
     """Successor function and packing for one (rule set, shape, terrain, scheduler)."""
 
-    def __init__(self, rules: RuleSet, shape: Shape, terrain: Terrain, scheduler: str) -> None:
+    def __init__(
+        self, rules: RuleSet, shape: Shape, terrain: Terrain, scheduler: str, reduce: bool = True
+    ) -> None:
         if scheduler not in SCHEDULERS:
             raise VerifyError(f"unknown scheduler {scheduler!r} (one of {', '.join(SCHEDULERS)})")
         if shape.depth != 1:
             raise VerifyError(f"shape {shape}: the verifier handles one layer (WxH) only")
         self.rules, self.shape, self.terrain, self.scheduler = rules, shape, terrain, scheduler
         self.round_robin = scheduler == "round-robin"
+        #: partial-order reduction (round-robin only; see :meth:`certainly_idle`)
+        self.reduce = bool(reduce) and self.round_robin
         n = shape.modules
         self.n_modules = n
         self.n_states = rules.num_states
@@ -297,8 +301,75 @@ class Explorer:
                 return comp == occ
             comp = grown
 
+    def _dilate(self, board: int) -> int:
+        """The cells within one step (the 8 neighbours and the cell) of the board's cells."""
+        fw = self.fw
+        row = board | (board << 1) | (board >> 1)
+        return (row | (row << fw) | (row >> fw)) & self.frame_mask
+
+    def grounded(self, occ: int, obstacles: int) -> bool:
+        """Some module has a face neighbour (4 of them) that is floor or obstacle."""
+        fw = self.fw
+        near = (obstacles << 1) | (obstacles >> 1) | (obstacles << fw) | (obstacles >> fw)
+        return bool(occ & near)
+
+    def certainly_idle(self, boards: list[int], obstacles: int, avail: int, matched: int) -> int:
+        """Board of the unprocessed modules no rule can fire for before the round ends.
+
+        A fixpoint over the categories each cell may take before the round ends (``poss``, one
+        board per category: the cells that may hold it). At first every cell holds only its own.
+        A module *may fire* when some rule's every test allows a category its cell may hold;
+        then its cell may become empty (a moving rule) or hold the rule's new state, and the
+        rule's destination may hold the module. Only unprocessed modules act before the round
+        ends, each once, from the cell it holds now. Any order of their turns writes only what
+        ``poss`` allows (induction over the turns: a turn that fires matched categories ``poss``
+        allows), so a module that may not fire idles in every order, changes nothing but its
+        processed bit, and commutes with every turn: the reduced search processes them all in one
+        step (docs/verification.md, "Partial-order reduction").
+        """
+        occ = 0
+        for b in boards:
+            occ |= b
+        n_cats = self.rules.num_categories
+        poss = [0] * n_cats
+        poss[EMPTY] = self.frame_mask & ~(occ | obstacles)
+        poss[OBSTACLE] = obstacles
+        for s, b in enumerate(boards):
+            poss[MODULE + s] = b
+        writers = 0
+        while True:
+            unions = []
+            for cs in self.cat_sets:
+                u = 0
+                for c in cs:
+                    u |= poss[c]
+                unions.append(u)
+            before = (writers, tuple(poss))
+            for k, tests in enumerate(self.rule_tests):
+                f = avail
+                for off, idx in tests:
+                    if not f:
+                        break
+                    u = unions[idx]
+                    f &= u >> off if off >= 0 else u << -off
+                if not f:
+                    continue
+                writers |= f
+                off, _dx, moves, set_state = self.rule_moves[k]
+                if moves:
+                    poss[EMPTY] |= f
+                    dest = f << off if off >= 0 else f >> -off
+                    for s in range(self.n_states):
+                        if set_state == s or (set_state < 0 and boards[s] & f):
+                            poss[MODULE + s] |= dest
+                elif set_state >= 0:
+                    poss[MODULE + set_state] |= f
+            if (writers, tuple(poss)) == before:
+                return avail & ~writers
+
     def successors(self, key: int):
-        """Yield (successor key, dx, acting bit, rule or IDLE, split, exact); sets self.last_matched."""
+        """Yield (successor key, dx, acting bit, rule or IDLE, split, exact); sets self.last_matched
+        and self.last_grounded."""
         boards, proc, code = self.unpack(key)
         fx0 = self.fx0_of_code(code)
         obstacles = self.obstacle_board(fx0)
@@ -310,11 +381,28 @@ class Explorer:
         for f in fires:
             matched |= f
         self.last_matched = matched
+        self.last_grounded = self.grounded(occ, obstacles)
         rr = self.round_robin
         if rr:
             avail = occ & ~proc
             if proc == 0 and not matched:
                 return  # a whole round in which no rule fires: deadlock
+            if self.reduce:
+                idle = self.certainly_idle(boards, obstacles, avail, matched)
+                if idle:
+                    # One step for every module that idles whatever the order (see certainly_idle).
+                    new_proc = proc | idle
+                    if new_proc == occ:
+                        new_proc = 0
+                    yield (
+                        self.pack(boards, new_proc, code),
+                        0,
+                        (idle & -idle).bit_length() - 1,
+                        IDLE,
+                        False,
+                        True,
+                    )
+                    return
         else:
             avail = occ
             proc = 0
@@ -389,6 +477,7 @@ class Explorer:
         progress: Callable[[dict], None] | None = None,
     ) -> Exploration:
         """Breadth-first search from the start; split states are recorded and not expanded.
+        With ``self.reduce`` (round-robin) the partial-order reduction applies, in both searches.
 
         Compiled (``compiled.py``) unless ``reference`` asks for the slow Python search, which
         gives the same states in the same order and is kept as the check on the compiled one.
@@ -413,7 +502,9 @@ class Explorer:
         keys = [start]
         parent, via_cell, via_rule = array("q", [-1]), array("q", [-1]), array("b", [IDLE])
         src, dst, wdx, exact_e, via_exact = array("q"), array("q"), array("b"), array("b"), array("b", [1])
+        moved_e = array("b")
         splits: list[int] = []
+        airborne: list[int] = []
         deadlocks: list[int] = []
         queue = deque([0])
         complete = True
@@ -446,8 +537,11 @@ class Explorer:
                 dst.append(v)
                 wdx.append(dx)
                 exact_e.append(exact)
+                moved_e.append(1 if k >= 0 and self.rule_moves[k][2] else 0)
             if not complete:
                 break
+            if not self.last_grounded:
+                airborne.append(u)
             if not any_succ:
                 deadlocks.append(u)
         seconds = time.perf_counter() - t0
@@ -473,6 +567,8 @@ class Explorer:
                 index, keys, parent, via_cell, via_rule, via_exact, src, dst, wdx, exact_e
             ),
             expanded=expanded,
+            airborne_states=airborne,
+            edge_moved=moved_e,
         )
 
 

@@ -23,9 +23,12 @@ import numpy as np
 @nb.njit(cache=True, inline="always")
 def _allowed(v, t, e, mode, comp1, w, shift, pot):
     """Whether edge e (v -> t) is in the subgraph: mode 0 every edge; mode 1 the edges inside
-    a component of ``comp1`` whose reduced weight ``w + pot[v] - pot[t]`` is 0."""
+    a component of ``comp1`` whose reduced weight ``w + pot[v] - pot[t]`` is 0; mode 2 the edges
+    whose bit ``(w >> shift) & 1`` (the compiled search's "moved" bit) is 0."""
     if mode == 0:
         return True
+    if mode == 2:
+        return ((np.int64(w[e]) >> shift) & 1) == 0
     if comp1[v] != comp1[t]:
         return False
     return (np.int64(w[e]) >> shift) + pot[v] - pot[t] == 0
@@ -136,9 +139,9 @@ def _inside_mask(n, indptr, targets, comp):
 
 
 @nb.njit(cache=True)
-def _cycle_bfs(n, indptr, targets, start, comp, comp1, w, shift, pot):
-    """CSR positions of a shortest cycle from ``start`` back to it over the edges of the zero
-    subgraph inside ``comp``'s components (BFS, edges of a node in order)."""
+def _cycle_bfs(n, indptr, targets, start, comp, mode, comp1, w, shift, pot):
+    """CSR positions of a shortest cycle from ``start`` back to it over the edges of the
+    ``mode`` subgraph inside ``comp``'s components (BFS, edges of a node in order)."""
     prev = np.full(n, -1, np.int64)
     seen = np.zeros(n, np.bool_)
     queue = np.empty(n, np.int32)
@@ -152,7 +155,7 @@ def _cycle_bfs(n, indptr, targets, start, comp, comp1, w, shift, pot):
         head += 1
         for e in range(indptr[u], indptr[u + 1]):
             v = targets[e]
-            if comp[u] != comp[v] or not _allowed(u, v, e, 1, comp1, w, shift, pot):
+            if comp[u] != comp[v] or not _allowed(u, v, e, mode, comp1, w, shift, pot):
                 continue
             if v == start:
                 path = [e]
@@ -304,4 +307,38 @@ def find_non_progress_cycle_csr(
     on_cycle, _, start = _scan(n, indptr, targets, comp2, 1, comp1, w, shift, pot, depth)
     if on_cycle == 0:
         return None
-    return [int(e) for e in _cycle_bfs(n, indptr, targets, start, comp2, comp1, w, shift, pot)]
+    return [int(e) for e in _cycle_bfs(n, indptr, targets, start, comp2, 1, comp1, w, shift, pot)]
+
+
+def find_livelock_cycle_csr(
+    n: int, indptr: np.ndarray, targets: np.ndarray, moved: np.ndarray, shift: int, depth: np.ndarray
+) -> list[int] | None:
+    """CSR positions of a cycle in which no module moves (``(moved[e] >> shift) & 1 == 0`` on
+    every edge), through the state nearest the start, or None.
+
+    Why: such a cycle is a livelock (states change, nothing moves: in round-robin every cycle
+    passes a round end, and a round with no rule firing is a deadlock, a state with no edges, so
+    some state change fires in it); a non-progress cycle with moves is a drift or a shuffle.
+    """
+    indptr = np.asarray(indptr, np.int64)
+    targets = np.asarray(targets)
+    depth = np.asarray(depth)
+    if len(targets) == 0:
+        return None
+    comp = _tarjan(n, indptr, targets, 2, _NO_COMP, moved, shift, _NO_POT)
+    on_cycle, _, start = _scan(n, indptr, targets, comp, 2, _NO_COMP, moved, shift, _NO_POT, depth)
+    if on_cycle == 0:
+        return None
+    return [int(e) for e in _cycle_bfs(n, indptr, targets, start, comp, 2, _NO_COMP, moved, shift, _NO_POT)]
+
+
+def find_livelock_cycle(
+    n: int, src: np.ndarray, dst: np.ndarray, moved: np.ndarray, depth: np.ndarray
+) -> list[int] | None:
+    """:func:`find_livelock_cycle_csr` on an edge list (edge indices)."""
+    indptr, targets, order = _csr(n, src, dst)
+    mv = np.asarray(moved, np.int8)
+    cycle = find_livelock_cycle_csr(n, indptr, targets, mv if order is None else mv[order], 0, depth)
+    if cycle is None or order is None:
+        return cycle
+    return [int(order[e]) for e in cycle]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -15,14 +15,22 @@ from ca_env.core.terrain import Terrain, parse_terrain
 from ca_env.core.world import Shape, parse_shape
 from ca_env.rulelang import RuleSet, load_rules
 from ca_env.verify.compiled import bfs_depths
-from ca_env.verify.explore import IDLE, Exploration, Explorer, default_max_states
-from ca_env.verify.graph import find_non_progress_cycle, find_non_progress_cycle_csr
+from ca_env.verify.explore import IDLE, Exploration, Explorer, VerifyError, default_max_states
+from ca_env.verify.graph import (
+    find_livelock_cycle,
+    find_livelock_cycle_csr,
+    find_non_progress_cycle,
+    find_non_progress_cycle_csr,
+)
 
 HOLDS = "holds"
 VIOLATED = "violated"
 UNKNOWN_BOUND = "unknown (bound reached)"
 UNKNOWN_INEXACT = "unknown (counterexample passes an over-approximated step)"
-PROPERTIES = ("safety", "deadlock_free", "progress")
+#: What ``verify`` decides: one piece; some rule fires each round; every cycle moves east; some
+#: module touches the terrain in every state; no cycle in which nothing moves (a livelock, also
+#: a progress violation, named apart as issue 23's term).
+PROPERTIES = ("safety", "deadlock_free", "progress", "grounded", "livelock_free")
 
 
 @dataclass
@@ -118,31 +126,46 @@ def verify(
     max_states: int | None = None,
     reference: bool = False,
     progress: Callable[[dict], None] | None = None,
+    reduce: bool = True,
+    properties: Sequence[str] | None = None,
 ) -> VerifyResult:
-    """Explore every schedule and judge safety, deadlock freedom and progress separately.
+    """Explore every schedule and judge each of ``properties`` (default: all of
+    :data:`PROPERTIES`) separately.
 
     ``max_states=None`` means :func:`default_max_states` (a bound from the free memory), so a
     too-large robot ends with ``unknown (bound reached)`` rather than a MemoryError.
     ``reference`` runs the slow Python search instead of the compiled one (same results).
+    ``reduce`` (round-robin) applies the partial-order reduction (same verdicts, fewer states;
+    ``False`` explores every interleaving). ``properties`` names the verdicts wanted, e.g.
+    ``("safety", "grounded")`` for a search constraint; the others are not reported.
     """
+    wanted = tuple(PROPERTIES if properties is None else properties)
+    unknown = [p for p in wanted if p not in PROPERTIES]
+    if unknown:
+        raise VerifyError(f"unknown property {unknown[0]!r} (one of {', '.join(PROPERTIES)})")
     rule_set = rules if isinstance(rules, RuleSet) else load_rules(rules)
     shp = parse_shape(shape) if not isinstance(shape, Shape) else shape
     ter = parse_terrain(terrain) if isinstance(terrain, str) else terrain
-    explorer = Explorer(rule_set, shp, ter, scheduler)
+    explorer = Explorer(rule_set, shp, ter, scheduler, reduce=reduce)
     if max_states is None:
         max_states = default_max_states()
     t0 = time.perf_counter()
     ex = explorer.explore(max_states, reference=reference, progress=progress)
     depth = _depths(ex)
+    cycle = livelock = None
     if ex.edge_indptr is not None and ex.edge_weight is not None:  # the compiled search's CSR
         weights, shift = ex.edge_weight
-        cycle = find_non_progress_cycle_csr(
-            ex.num_states, np.asarray(ex.edge_indptr), np.asarray(ex.edge_dst), weights, shift, depth
-        )
+        indptr, targets = np.asarray(ex.edge_indptr), np.asarray(ex.edge_dst)
+        if "progress" in wanted:
+            cycle = find_non_progress_cycle_csr(ex.num_states, indptr, targets, weights, shift, depth)
+        if "livelock_free" in wanted:
+            livelock = find_livelock_cycle_csr(ex.num_states, indptr, targets, weights, 1, depth)
     else:
-        cycle = find_non_progress_cycle(
-            ex.num_states, np.asarray(ex.edge_src), np.asarray(ex.edge_dst), np.asarray(ex.edge_dx), depth
-        )
+        src, dst = np.asarray(ex.edge_src), np.asarray(ex.edge_dst)
+        if "progress" in wanted:
+            cycle = find_non_progress_cycle(ex.num_states, src, dst, np.asarray(ex.edge_dx), depth)
+        if "livelock_free" in wanted:
+            livelock = find_livelock_cycle(ex.num_states, src, dst, np.asarray(ex.edge_moved), depth)
     seconds = time.perf_counter() - t0
     undecided = UNKNOWN_BOUND if not ex.complete else None
     exact_tree = np.asarray(ex.via_exact, np.int8)
@@ -150,31 +173,42 @@ def verify(
     inexact: set[str] = set()
     traces: dict[str, Trace] = {}
     verdicts: dict[str, str] = {}
-    if len(ex.split_states):
+    if len(ex.split_states) and "safety" in wanted:
         bad = _nearest(ex.split_states, depth)
         traces["safety"] = _trace(explorer, ex, ex.path_to(bad), [], "safety", "the robot splits")
         if not exact_tree[ex.path_to(bad)].all():
             inexact.add("safety")
-    if len(ex.deadlock_states):
+    if len(ex.deadlock_states) and "deadlock_free" in wanted:
         bad = _nearest(ex.deadlock_states, depth)
         what = "a whole round in which no rule fires" if explorer.round_robin else "no rule applies anywhere"
         traces["deadlock_free"] = _trace(explorer, ex, ex.path_to(bad), [], "deadlock_free", what)
         if not exact_tree[ex.path_to(bad)].all():
             inexact.add("deadlock_free")
-    if cycle is not None:
-        total = sum(int(ex.edge_dx[e]) for e in cycle)
-        head = int(ex.edge_src[cycle[0]])
-        if not (exact_tree[ex.path_to(head)].all() and all(int(ex.edge_exact[e]) for e in cycle)):
-            inexact.add("progress")
-        traces["progress"] = _trace(
+    if len(ex.airborne_states) and "grounded" in wanted:
+        bad = _nearest(ex.airborne_states, depth)
+        traces["grounded"] = _trace(
+            explorer, ex, ex.path_to(bad), [], "grounded", "no module touches the terrain (airborne)"
+        )
+        if not exact_tree[ex.path_to(bad)].all():
+            inexact.add("grounded")
+    for prop, cyc in (("progress", cycle), ("livelock_free", livelock)):
+        if cyc is None:
+            continue
+        total = sum(int(ex.edge_dx[e]) for e in cyc)
+        head = int(ex.edge_src[cyc[0]])
+        if not (exact_tree[ex.path_to(head)].all() and all(int(ex.edge_exact[e]) for e in cyc)):
+            inexact.add(prop)
+        moves = sum(int(ex.edge_moved[e]) for e in cyc)
+        kind = "a livelock: states change, no module moves" if moves == 0 else f"{moves} moves"
+        traces[prop] = _trace(
             explorer,
             ex,
             ex.path_to(head),
-            cycle,
-            "progress",
-            f"a cycle of {len(cycle)} steps whose total x displacement is {total} (<= 0)",
+            cyc,
+            prop,
+            f"a cycle ({kind}) whose total x displacement is {total} (<= 0)",
         )
-    for prop in PROPERTIES:
+    for prop in wanted:
         if prop in traces:
             verdicts[prop] = UNKNOWN_INEXACT if prop in inexact else VIOLATED
         else:
@@ -228,7 +262,10 @@ def _trace(
     pairs = [(path[i], path[i + 1]) for i in range(len(path) - 1)]
     pairs += [(int(ex.edge_src[e]), int(ex.edge_dst[e])) for e in cycle_edges]
     steps: list[Step] = []
-    for u, v in pairs:
+    cycle_start = None
+    for n_pair, (u, v) in enumerate(pairs):
+        if cycle_edges and n_pair == len(pairs) - len(cycle_edges):
+            cycle_start = len(steps)
         p, k = _transition(explorer, ex.keys[u], ex.keys[v])
         fx0 = int(pos[:, 0].min()) - explorer.pad
         xr, y = explorer.cell_of(p)
@@ -237,19 +274,34 @@ def _trace(
         assert len(hit) == 1, f"no module at {at} in the replay"
         module = int(hit[0])
         if k == IDLE:
-            rule_name, move = "-", "stay"
-        else:
-            rule = explorer.rules.rules[k]
-            rule_name, move = rule.name, DIRECTION_NAMES[rule.move]
-            pos[module] += DIRECTIONS[rule.move]
-            if rule.set_state >= 0:
-                states[module] = rule.set_state
+            # An idle step of the reduced search processes several modules at once (every one
+            # that idles whatever the order): one line each, in cell order.
+            boards_u, proc_u, _ = explorer.unpack(ex.keys[u])
+            _, proc_v, _ = explorer.unpack(ex.keys[v])
+            occ = 0
+            for b in boards_u:
+                occ |= b
+            newly = (occ & ~proc_u) if proc_v == 0 and explorer.round_robin else (proc_v & ~proc_u)
+            newly = newly or (1 << p)
+            while newly:
+                low = newly & -newly
+                newly ^= low
+                xr_i, y_i = explorer.cell_of(low.bit_length() - 1)
+                at_i = (fx0 + xr_i, y_i)
+                idx = np.nonzero((pos[:, 0] == at_i[0]) & (pos[:, 1] == at_i[1]))[0]
+                assert len(idx) == 1, f"no module at {at_i} in the replay"
+                end = explorer.round_robin and proc_v == 0 and not newly
+                steps.append(Step(int(idx[0]), "-", "stay", at_i, end, pos.copy(), states.copy()))
+            continue
+        rule = explorer.rules.rules[k]
+        rule_name, move = rule.name, DIRECTION_NAMES[rule.move]
+        pos[module] += DIRECTIONS[rule.move]
+        if rule.set_state >= 0:
+            states[module] = rule.set_state
         _, proc, _ = explorer.unpack(ex.keys[v])
         round_end = explorer.round_robin and proc == 0
         steps.append(Step(module, rule_name, move, at, round_end, pos.copy(), states.copy()))
-    return Trace(
-        prop, what, start_pos, start_states, steps, len(pairs) - len(cycle_edges) if cycle_edges else None
-    )
+    return Trace(prop, what, start_pos, start_states, steps, cycle_start)
 
 
 def format_trace(trace: Trace, terrain: Terrain, idle_lines: bool = True) -> str:

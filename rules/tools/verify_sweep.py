@@ -16,6 +16,10 @@ from ca_env.verify import verify
 
 #: the sweep's bound per case (``ca-env verify`` takes the same as ``--max-states``)
 DEFAULT_MAX_STATES = 5_000_000
+#: the robots small enough for a full (unreduced) search of every case in a test
+SMALL_SHAPES = ("3x2", "4x2", "3x3")
+#: the rule sets each family's claim is about (the default of ``--rules``)
+FAMILY_RULES = {"low": ("eight", "eight_rulesmd"), "high": ("twentytwo", "twentytwo_without_a5")}
 
 
 def cases(family: str):
@@ -43,23 +47,31 @@ def cases(family: str):
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--rules", required=True, help="comma-separated names or paths")
+    p.add_argument("--rules", default=None, help="comma-separated names or paths (default: the family's)")
     p.add_argument("--family", choices=("low", "high"), required=True)
     p.add_argument("--max-states", type=int, default=DEFAULT_MAX_STATES)
     p.add_argument("--shapes", default=None, help="comma-separated robots to keep, e.g. 3x2,4x2,3x3")
+    p.add_argument("--no-reduction", action="store_true", help="explore every interleaving")
     args = p.parse_args()
-    print("| rules | shape | terrain | states | complete | safety | deadlock-free | progress | command |")
-    print("|---|---|---|---:|---|---|---|---|---|")
-    for name in args.rules.split(","):
+    names = args.rules.split(",") if args.rules else list(FAMILY_RULES[args.family])
+    reduce = not args.no_reduction
+    print(
+        "| rules | shape | terrain | states | complete | safety | deadlock-free | progress | grounded "
+        "| livelock-free | command |"
+    )
+    print("|---|---|---|---:|---|---|---|---|---|---|---|")
+    for name in names:
         for shape, terrain in cases(args.family):
             if args.shapes is not None and shape not in args.shapes.split(","):
                 continue
-            r = verify(name, shape, terrain, "round-robin", max_states=args.max_states)
+            r = verify(name, shape, terrain, "round-robin", max_states=args.max_states, reduce=reduce)
             v = r.verdicts
             command = f"ca-env verify --rules {name} --shape {shape} --terrain {terrain} --max-states {args.max_states}"
+            command += " --no-reduction" if not reduce else ""
             print(
                 f"| {r.rules} | {shape} | {terrain} | {r.states} | {'yes' if r.complete else 'no'} "
-                f"| {v['safety']} | {v['deadlock_free']} | {v['progress']} | `{command}` |",
+                f"| {v['safety']} | {v['deadlock_free']} | {v['progress']} | {v['grounded']} "
+                f"| {v['livelock_free']} | `{command}` |",
                 flush=True,
             )
 
