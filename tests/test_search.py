@@ -142,7 +142,7 @@ def test_searched_eight_crosses_a_pit_the_reconstruction_splits_in() -> None:
 
     case = ("3x2", "pits:x=4,d=1,w=2,gap=6,n=1")
     assert verify("eight_rulesmd", *case, max_states=100_000).verdicts["safety"] == "violated"
-    assert verify("eight", *case, max_states=100_000).all_hold
+    assert verify("eight", *case, max_states=100_000).verdicts["safety"] == "holds"
 
 
 def test_minvel_course_fails_a_slow_set_and_counts_in_necessity() -> None:

@@ -209,12 +209,19 @@ def _course_name(c: Course) -> str:
 
 
 def verify_cases(
-    rules: RuleSet, cases: Sequence[VerifyCase], max_states: int, stop_early: bool = True
+    rules: RuleSet,
+    cases: Sequence[VerifyCase],
+    max_states: int,
+    stop_early: bool = True,
+    properties: Sequence[str] | None = None,
 ) -> list[dict]:
-    """Verify each case with a state bound; a violated case carries its counterexample."""
+    """Verify each case with a state bound; a violated case carries its counterexample.
+    ``properties``: the verdicts that count (default every one, ``grounded`` included)."""
     out = []
     for case in cases:
-        res = verify(rules, case.shape, case.terrain, case.scheduler, max_states=max_states)
+        res = verify(
+            rules, case.shape, case.terrain, case.scheduler, max_states=max_states, properties=properties
+        )
         violated = [p for p, v in res.verdicts.items() if v == VIOLATED]
         row: dict = {
             "case": f"{case.shape}@{case.terrain}@{case.scheduler}",

@@ -445,7 +445,7 @@ def _search(
         if (
             min(ctr[0] + bmax, limit) > states.shape[0]
             or ctr[1] + bmax > edge_dst.shape[0]
-            or 2 * (ctr[0] + bmax) > table.shape[0]
+            or 4 * (ctr[0] + bmax) > 3 * table.shape[0]
         ):
             ctr[4] = stamp
             return _GROW
@@ -960,8 +960,8 @@ class CompiledSpace:
                     new_e = max(_grown_size(edge_dst.shape[0]), ne + bmax)
                     _resize(edge_dst, new_e)
                     _resize(edge_info, new_e)
-                if 2 * (ns + bmax) > table.shape[0]:
-                    size = _pow2(2 * (ns + bmax))
+                if 4 * (ns + bmax) > 3 * table.shape[0]:  # at most 3/4 full
+                    size = _pow2(4 * (ns + bmax) // 3 + 1)
                     table = None  # free before the bigger one is built
                     table = _rehash(states, ns, size)
             now = time.perf_counter()
