@@ -3,7 +3,8 @@ as a markdown row with the command that reproduces it.
 
     .venv/bin/python rules/tools/verify_table.py [--only five,eight] > /tmp/verification.md
 
-"violated (k steps)" gives the length of the shortest counterexample; "(inexact edges)" marks an
+Round-robin rows use the partial-order reduction (``--no-reduction`` gives the full graph's
+counts). "violated (k steps)" gives the length of the shortest counterexample; "(inexact edges)" marks an
 async row whose search needed over-approximated steps (docs/verification.md). Timings are of
 this machine and this run; states, transitions and verdicts do not depend on it.
 """
@@ -18,7 +19,7 @@ from ca_env.verify import verify
 CASES: tuple[tuple[str, str, str, str, int | None], ...] = (
     *(
         ("five", s, "flat", "round-robin", None)
-        for s in ("3x2", "4x2", "5x2", "3x3", "4x3", "5x3", "3x4", "6x3", "5x4")
+        for s in ("3x2", "4x2", "5x2", "3x3", "4x3", "5x3", "3x4", "6x3", "5x4", "6x4")
     ),
     *(("five", s, "flat", "async", None) for s in ("3x2", "4x2", "3x3", "4x3", "5x3")),
     ("eight", "3x2", "flat", "round-robin", None),
@@ -40,12 +41,14 @@ CASES: tuple[tuple[str, str, str, str, int | None], ...] = (
     ("twentytwo", "3x2", "wall:x=4,h=2,w=1", "async", None),
     ("twentytwo", "3x2", "wall:x=4,h=3,w=1", "round-robin", None),
     ("twentytwo", "3x2", "wall:x=4,h=3,w=1", "async", None),
+    ("twentytwo", "3x3", "wall:x=4,h=4,w=1", "round-robin", None),
+    ("five", "3x2", "pits:x=4,d=1,w=6,gap=6,n=1", "round-robin", None),
 )
 
 HEADER = (
     "| rules | shape | terrain | scheduler | states | transitions | safety | deadlock-free | progress "
-    "| s | states/s | bytes/state | command |\n"
-    "|---|---|---|---|---:|---:|---|---|---|---:|---:|---:|---|"
+    "| grounded | livelock-free | s | states/s | bytes/state | command |\n"
+    "|---|---|---|---|---:|---:|---|---|---|---|---|---:|---:|---:|---|"
 )
 
 
@@ -65,7 +68,8 @@ def row(rules: str, shape: str, terrain: str, scheduler: str, max_states: int | 
     )
     return (
         f"| {rules} | {shape} | {terrain} | {sched} | {result.states} | {result.transitions} "
-        f"| {verdict('safety')} | {verdict('deadlock_free')} | {verdict('progress')} | {result.seconds:.2f} "
+        f"| {verdict('safety')} | {verdict('deadlock_free')} | {verdict('progress')} "
+        f"| {verdict('grounded')} | {verdict('livelock_free')} | {result.seconds:.2f} "
         f"| {result.states_per_second:.0f} | {result.bytes_per_state:.0f} | `{command}` |"
     )
 
