@@ -224,3 +224,59 @@ def test_cli_reports_grounded_and_livelock(capsys):
 
     data = json.loads(capsys.readouterr().out)
     assert data["states"] == 456 and data["grounded"] == HOLDS and data["livelock_free"] == HOLDS
+
+
+@pytest.mark.slow
+def test_compiled_reduction_equals_the_reference_with_two_states_over_a_wall():
+    """A case where moving modules of both states are possible writers at once (the reference
+    once over-approximated their destinations' states: the compiled search differed)."""
+    explorer = Explorer(
+        load_rules("twentytwo_without_a5"),
+        parse_shape("3x3"),
+        parse_terrain("wall:x=4,h=6,w=1"),
+        "round-robin",
+    )
+    fast, ref = explorer.explore(), explorer.explore(reference=True)
+    assert list(fast.keys) == list(ref.keys)
+    assert np.array_equal(np.asarray(fast.edge_dst), np.asarray(ref.edge_dst))
+
+
+# -- the lead's adversarial fixtures, and robots that rise out of the frame -----------------------
+
+_ADVERSARIAL = Path(__file__).resolve().parent / "data" / "adversarial"
+
+
+def test_the_toggler_is_a_livelock_and_the_flyer_leaves_the_ground():
+    toggler = verify(str(_ADVERSARIAL / "toggler.rules"), "3x2")
+    assert toggler.verdicts["livelock_free"] == VIOLATED
+    assert toggler.verdicts["progress"] == VIOLATED
+    assert all(s.move == "stay" for s in toggler.traces["livelock_free"].steps)
+    flyer = verify(str(_ADVERSARIAL / "flyer.rules"), "3x2", "wall:x=4,h=1,w=1")
+    assert flyer.verdicts["grounded"] == VIOLATED
+    assert not _touches(flyer.traces["grounded"].steps[-1].positions, "wall:x=4,h=1,w=1")
+
+
+_RISER = """
+name: riser
+rule R1: move NE
+    ? # .
+    ? @ .
+    ? ? ?
+rule R2: move NE
+    ? . .
+    ? @ #
+    ? ? ?
+"""
+
+
+@pytest.mark.parametrize("reference", [False, True])
+def test_a_robot_that_rises_for_ever_is_airborne_and_nothing_else_is_claimed(reference):
+    """Two modules leapfrog north-east for ever. The frame ends above any robot that touches the
+    terrain: such a state is airborne (grounded violated, a real path) and is not expanded, so
+    the other verdicts are unknown, not a deadlock at the frame's edge."""
+    from ca_env.rulelang import parse_rules
+
+    r = verify(parse_rules(_RISER, "riser.rules"), "1x2", reference=reference)
+    assert r.verdicts["grounded"] == VIOLATED
+    others = {v for k, v in r.verdicts.items() if k != "grounded"}
+    assert others == {"unknown (the robot rises out of the frame)"}

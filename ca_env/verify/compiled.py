@@ -61,7 +61,8 @@ _BATCH = 16
     P_WINDOW,
     P_MARGIN,
     P_REDUCE,
-) = range(22)
+    P_CEIL,
+) = range(23)
 
 _U1 = np.uint64(1)
 _HASH_C1 = np.uint64(0xFF51AFD7ED558CCD)
@@ -342,7 +343,8 @@ def _search(
     """Expand states from ctr[2] in index order (split states are skipped) until done or paused.
 
     ctr: [n_states, n_edges, head, expanded, stamp, inexact edges]. flags: bit 0 split, bit 1
-    deadlock, bit 2 airborne (no module touches the terrain). edge_start[u]: index of u's first
+    deadlock, bit 2 airborne (no module touches the terrain), bit 3 above the ceiling (a module
+    at frame cell >= ``prm[P_CEIL]``, see ``Explorer.ceiling_cell``; not expanded). edge_start[u]: index of u's first
     edge (edges are grouped by source in BFS order); edge_info: ``dx << 2 | moved << 1 | exact``.
 
     ``prm[P_REDUCE]`` (round-robin): the partial-order reduction of ``Explorer.certainly_idle``,
@@ -415,6 +417,7 @@ def _search(
     b_moved = np.empty(bmax, np.int64)
     b_air = np.empty(_BATCH, np.int64)  # 1: no module of the batch's state touches the terrain
     reduce_on = rr and prm[P_REDUCE] != 0
+    ceil_cell = prm[P_CEIL]
     ex_stamp = np.zeros(fbits, np.int64)  # ex_bits[q] holds for this state when == mstamp
     ex_bits = np.zeros(fbits, np.uint8)
     mstamp = 0
@@ -457,7 +460,7 @@ def _search(
         ns_ = 0
         u = ctr[2]
         while nb_ < _BATCH and u < ctr[0]:
-            if flags[u] & 1:
+            if flags[u] & 9:  # split, or above the ceiling: not expanded
                 u += 1
                 continue
             cur = u
@@ -687,7 +690,7 @@ def _search(
                         b_cell[ns_] = cells[i]
                         b_rule[ns_] = k
                         b_exact[ns_] = exact
-                        b_split[ns_] = 1 if split else 0
+                        b_split[ns_] = (1 if split else 0) | (8 if moves and dest >= ceil_cell else 0)
                         b_dx[ns_] = rule_dx[k]
                         b_moved[ns_] = 1 if moves else 0
                         ns_ += 1
@@ -728,7 +731,7 @@ def _search(
         # -- look up and insert in order -------------------------------------------------------
         j = 0
         for u in range(ctr[2], u_end):
-            if flags[u] & 1:
+            if flags[u] & 9:
                 edge_start[u] = ctr[1]
                 ctr[2] += 1
                 continue
@@ -846,7 +849,7 @@ class CompiledSpace:
             solid = np.unpackbits(bits, bitorder="little")[: ex.fbits].astype(bool)
             bases[r, solid] = 1  # OBSTACLE
         self.bases = bases
-        self.prm = np.zeros(22, np.int64)
+        self.prm = np.zeros(23, np.int64)
         p = self.prm
         p[P_W], p[P_N], p[P_FBW], p[P_CELL_BITS], p[P_STATE_BITS] = (
             self.n_words,
@@ -862,6 +865,7 @@ class CompiledSpace:
         p[P_WINDOW] = window
         p[P_MARGIN] = max([abs(o) for o in offs], default=0)
         p[P_REDUCE] = int(ex.reduce)
+        p[P_CEIL] = ex.ceiling_cell
 
     @property
     def key_bytes(self) -> int:
@@ -1025,6 +1029,7 @@ class CompiledSpace:
             edge_weight=(info, 2),
             all_exact=int(ctr[5]) == 0,
             airborne_states=np.nonzero(flags[:ns] & 4)[0],
+            ceiling_states=np.nonzero(flags[:ns] & 8)[0],
             edge_moved=EdgeColumn(ne, lambda idx: (info[idx] >> 1) & 1),
         )
 

@@ -49,6 +49,9 @@ class Exploration:
     all_exact: bool | None = None  # every edge exact (None: look at edge_exact)
     # unsplit states expanded in which no module touches the terrain (BFS order)
     airborne_states: Sequence[int] = ()
+    # states with a module above every robot that touches the terrain (y > top + n): airborne,
+    # recorded and not expanded (the frame ends there), BFS order
+    ceiling_states: Sequence[int] = ()
     # 1 for an edge whose rule moves a module (0: a state change or idle turn); per edge
     edge_moved: Sequence[int] = ()
 

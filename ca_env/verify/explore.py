@@ -132,6 +132,10 @@ class Explorer:
         self.ylo = terrain.y_min - ry - 1
         top = max(terrain.y_top, 0)
         self.fh = top + n + ry + 3 - self.ylo
+        # A module at y > top + n is above any robot that touches the terrain (its lowest module
+        # is then above every obstacle), so the state is airborne; beyond it the frame would cut
+        # windows off. Such states are recorded and not expanded (see Exploration.ceiling_states).
+        self.ceiling_cell = (top + n + 1 - self.ylo) * self.fw
         self.fbits = self.fw * self.fh
         if self.fbits > MAX_FRAME_CELLS:
             raise VerifyError(
@@ -301,6 +305,11 @@ class Explorer:
                 return comp == occ
             comp = grown
 
+    def _above_ceiling(self, key: int) -> bool:
+        """Some module sits at frame cell >= ``ceiling_cell`` (y > top + n)."""
+        boards, _, _ = self.unpack(key)
+        return any(b >> self.ceiling_cell for b in boards)
+
     def _dilate(self, board: int) -> int:
         """The cells within one step (the 8 neighbours and the cell) of the board's cells."""
         fw = self.fw
@@ -358,10 +367,10 @@ class Explorer:
                 off, _dx, moves, set_state = self.rule_moves[k]
                 if moves:
                     poss[EMPTY] |= f
-                    dest = f << off if off >= 0 else f >> -off
                     for s in range(self.n_states):
-                        if set_state == s or (set_state < 0 and boards[s] & f):
-                            poss[MODULE + s] |= dest
+                        # the destinations of the modules that arrive in state s
+                        src = f if set_state == s else (f & boards[s] if set_state < 0 else 0)
+                        poss[MODULE + s] |= src << off if off >= 0 else src >> -off
                 elif set_state >= 0:
                     poss[MODULE + set_state] |= f
             if (writers, tuple(poss)) == before:
@@ -505,6 +514,7 @@ class Explorer:
         moved_e = array("b")
         splits: list[int] = []
         airborne: list[int] = []
+        ceiling: list[int] = []
         deadlocks: list[int] = []
         queue = deque([0])
         complete = True
@@ -529,9 +539,12 @@ class Explorer:
                     via_cell.append(p)
                     via_rule.append(k)
                     via_exact.append(exact)
+                    above = self._above_ceiling(succ)
+                    if above:
+                        ceiling.append(v)
                     if split:
                         splits.append(v)
-                    else:
+                    elif not above:
                         queue.append(v)
                 src.append(u)
                 dst.append(v)
@@ -568,6 +581,7 @@ class Explorer:
             ),
             expanded=expanded,
             airborne_states=airborne,
+            ceiling_states=ceiling,
             edge_moved=moved_e,
         )
 

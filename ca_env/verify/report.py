@@ -27,6 +27,7 @@ HOLDS = "holds"
 VIOLATED = "violated"
 UNKNOWN_BOUND = "unknown (bound reached)"
 UNKNOWN_INEXACT = "unknown (counterexample passes an over-approximated step)"
+UNKNOWN_CEILING = "unknown (the robot rises out of the frame)"
 #: What ``verify`` decides: one piece; some rule fires each round; every cycle moves east; some
 #: module touches the terrain in every state; no cycle in which nothing moves (a livelock, also
 #: a progress violation, named apart as issue 23's term).
@@ -184,8 +185,11 @@ def verify(
         traces["deadlock_free"] = _trace(explorer, ex, ex.path_to(bad), [], "deadlock_free", what)
         if not exact_tree[ex.path_to(bad)].all():
             inexact.add("deadlock_free")
-    if len(ex.airborne_states) and "grounded" in wanted:
-        bad = _nearest(ex.airborne_states, depth)
+    airborne = np.concatenate(
+        [np.asarray(ex.airborne_states, np.int64), np.asarray(ex.ceiling_states, np.int64)]
+    )
+    if len(airborne) and "grounded" in wanted:
+        bad = _nearest(airborne, depth)
         traces["grounded"] = _trace(
             explorer, ex, ex.path_to(bad), [], "grounded", "no module touches the terrain (airborne)"
         )
@@ -208,6 +212,9 @@ def verify(
             prop,
             f"a cycle ({kind}) whose total x displacement is {total} (<= 0)",
         )
+    # Above the ceiling the search stops (the frame ends): what holds below it is not proved.
+    if undecided is None and len(ex.ceiling_states):
+        undecided = UNKNOWN_CEILING
     for prop in wanted:
         if prop in traces:
             verdicts[prop] = UNKNOWN_INEXACT if prop in inexact else VIOLATED
