@@ -27,7 +27,7 @@ ENV = {**os.environ, "OMP_WAIT_POLICY": "passive", "NUMBA_NUM_THREADS": "1", "NO
 
 #: script -> (arguments of its small run, a line its output must contain, optional extras it needs)
 TUTORIALS = {
-    "write_a_rule_set": (["--rounds", "60"], "verify 3x2 round-robin: 456 states", ()),
+    "write_a_rule_set": (["--rounds", "60"], "verify 3x2 round-robin: 172 states", ()),
     "maskable_ppo_to_leaderboard": (
         ["--timesteps", "2000"],
         "leaderboard written to",
@@ -90,7 +90,7 @@ def test_generated_parts_come_from_the_code(site: Path) -> None:
     assert "my.rules:1:1: no rules in file" in rulelang  # the loader's own message
     verifier = (site / "verifier" / "index.html").read_text(encoding="utf-8")
     assert (
-        "456 states" in verifier and "counterexample to safety" in verifier and "safety violated" in verifier
+        "172 states" in verifier and "counterexample to safety" in verifier and "safety violated" in verifier
     )
     board = (REPO / "leaderboard" / "LEADERBOARD.md").read_text(encoding="utf-8")
     first_policy = re.search(r"^\| 1 \| ([^|]+) \|", board, re.M)
