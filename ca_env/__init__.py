@@ -4,6 +4,7 @@ from ca_env.envs.registration import (
     install_pettingzoo_registration,
     make,
     make_aec,
+    make_torchrl,
     make_vec,
     register,
     registry,
@@ -11,6 +12,6 @@ from ca_env.envs.registration import (
 
 __version__ = "0.1.0"
 
-__all__ = ["make", "make_aec", "make_vec", "register", "registry"]
+__all__ = ["make", "make_aec", "make_torchrl", "make_vec", "register", "registry"]
 
 install_pettingzoo_registration()

@@ -105,14 +105,17 @@ class LatticeBatch:
                 self._begin_turns(int(b))
 
     # ----------------------------------------------------------------- observation
-    def observe(self, masks_out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def observe(
+        self, masks_out: np.ndarray | None = None, obs_out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Fresh arrays: obs (B, N, C, k, k) int8, action masks (B, N, 9S) int8, legal bits (B, N).
 
         ``masks_out``, a C-contiguous (B, N, 9S) int8 array, receives the masks instead of a
-        fresh one (and is what is returned)."""
+        fresh one (and is what is returned); ``obs_out``, a C-contiguous (B, N, C, k, k) int8
+        array, the observations (the TorchRL env steps into its tensors' memory this way)."""
         w, cfg = self.world, self.config
         b, n = w.batch, w.modules
-        obs = np.empty((b, n, *cfg.obs_shape), dtype=np.int8)
+        obs = self._obs_out(obs_out)
         mask = self._masks_out(masks_out)
         legal = np.empty((b, n), dtype=np.int64)
         (observe_all if self.parallel else observe_all_serial)(
@@ -120,6 +123,14 @@ class LatticeBatch:
         )
         self._restrict(mask, legal)
         return obs, mask, legal
+
+    def _obs_out(self, obs_out: np.ndarray | None) -> np.ndarray:
+        shape = (self.batch, self.shape.modules, *self.config.obs_shape)
+        if obs_out is None:
+            return np.empty(shape, dtype=np.int8)
+        if obs_out.shape != shape or obs_out.dtype != np.int8 or not obs_out.flags.c_contiguous:
+            raise ValueError(f"obs_out must be a C-contiguous {shape} int8 array")
+        return obs_out
 
     def _masks_out(self, masks_out: np.ndarray | None) -> np.ndarray:
         shape = (self.batch, self.shape.modules, self.config.num_actions)
@@ -161,14 +172,18 @@ class LatticeBatch:
 
     # ----------------------------------------------------------------- dynamics
     def step(
-        self, actions: np.ndarray, legal: np.ndarray, masks_out: np.ndarray | None = None
+        self,
+        actions: np.ndarray,
+        legal: np.ndarray,
+        masks_out: np.ndarray | None = None,
+        obs_out: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """One step for every world, then the new observations.
 
         ``actions`` (B, N) int64 already range-checked, ``legal`` the (B, N) bit masks they
         were chosen on. Returns (obs, masks, legal bits) as :meth:`observe` does (``masks_out``
-        as there), and rewards (B, N) float64 (per module), terminated (B,) bool, components
-        (B,) int64.
+        and ``obs_out`` as there), and rewards (B, N) float64 (per module), terminated (B,) bool,
+        components (B,) int64.
         """
         w, cfg = self.world, self.config
         b, n = w.batch, w.modules
@@ -185,9 +200,9 @@ class LatticeBatch:
                 self.last_illegal, before, self.round_ended,
             )  # fmt: skip
             w.handle_growth()
-            obs, mask, new_legal = self.observe(masks_out)
+            obs, mask, new_legal = self.observe(masks_out, obs_out)
         else:
-            obs = np.empty((b, n, *cfg.obs_shape), dtype=np.int8)
+            obs = self._obs_out(obs_out)
             mask = self._masks_out(masks_out)
             new_legal = np.empty((b, n), dtype=np.int64)
             (round_and_observe if self.parallel else round_and_observe_serial)(
@@ -197,7 +212,7 @@ class LatticeBatch:
                 cfg.obs_range, self.nbits, obs, mask, new_legal, self.last_illegal, before,
             )  # fmt: skip
             if w.handle_growth():  # a window was reallocated: observe again (rare)
-                obs, mask, new_legal = self.observe(mask)
+                obs, mask, new_legal = self.observe(mask, obs)
             else:
                 self._restrict(mask, new_legal)
         self.illegal += self.last_illegal

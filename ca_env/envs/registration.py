@@ -100,6 +100,16 @@ def make_vec(id: str, num_worlds: int = 64, seed: int = 0, **kwargs: Any):
     return LatticeVecEnv(num_worlds=num_worlds, seed=seed, **_kwargs(id, kwargs))
 
 
+def make_torchrl(id: str, num_worlds: int = 64, device: str = "cpu", seed: int = 0, **kwargs: Any):
+    """The native TorchRL env of a registered id (``batch_size=(num_worlds,)``, the modules as
+    the agent group ``"agents"``); needs the ``torchrl`` extra. kwargs override the variant's
+    defaults as in :func:`make`, plus the view's own ``obs_dtype``, ``state`` and ``copy_outputs``
+    (:class:`ca_env.envs.torchrl.LatticeTorchRLEnv`)."""
+    from ca_env.envs.torchrl import LatticeTorchRLEnv
+
+    return LatticeTorchRLEnv(num_worlds=num_worlds, seed=seed, device=device, **_kwargs(id, kwargs))
+
+
 # ---------------------------------------------------------------------------- PettingZoo
 def _register_spec_with_pettingzoo(spec: EnvSpec) -> None:
     import pettingzoo
