@@ -52,8 +52,10 @@ CONFIG_DIR = "benchmarl_tasks"
 
 
 def task_config_path(task: str) -> Path:
-    """The shipped yaml of a task (``locomotion``, ``obstacles``, ``layers``)."""
-    path = Path(str(importlib.resources.files(CONFIG_PACKAGE).joinpath(CONFIG_DIR, f"{task.lower()}.yaml")))
+    """The shipped yaml of a task (``locomotion``, ``locomotion_spaced``, ``obstacles``, ``layers``)."""
+    path = Path(
+        str(importlib.resources.files(CONFIG_PACKAGE).joinpath(CONFIG_DIR).joinpath(f"{task.lower()}.yaml"))
+    )
     if not path.is_file():
         raise ValueError(f"no BenchMARL task config {path.name} in {path.parent}")
     return path
@@ -81,7 +83,9 @@ class CaEnvTaskClass(TaskClass):
         self, num_envs: int, continuous_actions: bool, seed: int | None, device: Any
     ) -> Callable[[], EnvBase]:
         if continuous_actions:
-            raise ValueError("ca_env's actions are discrete (9 moves x states): set prefer_continuous_actions")
+            raise ValueError(
+                "ca_env's actions are discrete (9 moves x states): set prefer_continuous_actions"
+            )
         config = dict(self.config)
         env_id = config.pop("env_id")
         return lambda: make_torchrl(
@@ -154,6 +158,7 @@ class CaEnvTask(Task):
     """The ca_env tasks BenchMARL can run; ``get_from_yaml()`` reads the shipped config."""
 
     LOCOMOTION = None
+    LOCOMOTION_SPACED = None
     OBSTACLES = None
     LAYERS = None
 
@@ -163,8 +168,13 @@ class CaEnvTask(Task):
 
     def get_from_yaml(self, path: str | None = None) -> TaskClass:
         """The task with its config from ``path`` (default: the shipped yaml of this task)."""
+        return self.configured(path)
+
+    def configured(self, path: str | None = None, **options: Any) -> TaskClass:
+        """The task from its yaml (``path`` or the shipped one) with ``options`` overriding env
+        options of it (``max_cycles=50``, ``shield="local"``...), checked as the yaml is."""
         where = Path(path) if path is not None else task_config_path(self.name)
-        config = check_task_config(_read_yaml_config(str(where)), str(where))
+        config = check_task_config({**_read_yaml_config(str(where)), **options}, str(where))
         return self.get_task(config=config)
 
 
@@ -226,7 +236,10 @@ def export_policy(
         "max_cycles": max_cycles,
         "seed": int(experiment.seed),
         "frames": int(getattr(experiment, "total_frames", 0)),
-        "layout": {"activation": "tanh", "layers": [list(actor[k].shape) for k in actor if k.endswith("weight")]},
+        "layout": {
+            "activation": "tanh",
+            "layers": [list(actor[k].shape) for k in actor if k.endswith("weight")],
+        },
         **(extra or {}),
     }
     text = json.dumps(meta, indent=2, sort_keys=True)
