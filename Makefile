@@ -2,7 +2,7 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-EXTRAS ?= test,plots,rl,ray,docs
+EXTRAS ?= test,plots,rl,ray,docs,torchrl,benchmarl
 STAMP := $(VENV)/.installed-$(EXTRAS)
 
 .PHONY: run leaderboard test lint bench docs clean

@@ -8,7 +8,8 @@ library) plays on one CPU thread (numba and torch both single-threaded, the kern
   way TorchRL's collectors step it;
 * ``bare_vec_env``: ``ca_env.make_vec`` (the SB3 VecEnv over the same batched core), ``step``;
 * ``pettingzoo_wrapper``: TorchRL's generic ``PettingZooWrapper`` over ``ca_env.make`` (one world
-  of N agents: what a TorchRL user without the native env would run).
+  of N agents: what a TorchRL user without the native env would run; None info values are
+  given as -1 first, since the wrapper cannot type them).
 
 ``--json`` prints one JSON object: those three keys in agent-steps/s, the same with ``_per_cpu_s``
 (agent-steps per second of process CPU time) and the run's settings. The figures are printed,
@@ -83,13 +84,33 @@ def bench_vec(env_id: str, worlds: int, steps: int, warmup: int, chunks: int) ->
     return _timed(run, steps, env.num_envs, chunks)
 
 
+def _numeric_infos(env):  # noqa: ANN001, ANN202 - a PettingZoo ParallelEnv
+    """The ParallelEnv with None info values (a ``deadlock_round`` that never came) as -1:
+    TorchRL's wrapper infers an info spec from the first infos and cannot type None."""
+    from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+    def fix(infos: dict) -> dict:
+        return {a: {k: -1 if v is None else v for k, v in info.items()} for a, info in infos.items()}
+
+    class NumericInfos(BaseParallelWrapper):
+        def reset(self, seed=None, options=None):  # noqa: ANN001, ANN202
+            obs, infos = self.env.reset(seed=seed, options=options)
+            return obs, fix(infos)
+
+        def step(self, actions):  # noqa: ANN001, ANN202
+            *out, infos = self.env.step(actions)
+            return (*out, fix(infos))
+
+    return NumericInfos(env)
+
+
 def bench_pettingzoo_wrapper(env_id: str, steps: int, warmup: int) -> tuple[float, float]:
     import torch
     from torchrl.envs import PettingZooWrapper
 
     import ca_env
 
-    env = PettingZooWrapper(ca_env.make(env_id), use_mask=True)
+    env = PettingZooWrapper(_numeric_infos(ca_env.make(env_id)), use_mask=True)
     gen = torch.Generator().manual_seed(0)
     group = next(iter(env.group_map))
     agents = len(env.group_map[group])

@@ -36,6 +36,11 @@ TUTORIALS = {
     "cleanrl_parallel_env": (["--iterations", "2", "--num-steps", "32"], "iteration 2:", ("torch",)),
     "rllib_parallel_env": (["--iterations", "1"], "iteration 1:", ("ray", "torch")),
     "evaluate_on_ray": (["--tasks", "flat-3x2"], "'evaluated': 6", ("ray",)),
+    "benchmarl_mappo": (
+        ["--iterations", "1", "--worlds", "4", "--frames", "200", "--rounds", "20"],
+        "benchmark flat-10x5 (20 rounds, 1 seed(s)): mappo velocity",
+        ("torch", "torchrl", "benchmarl"),
+    ),
 }
 
 

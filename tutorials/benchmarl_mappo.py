@@ -69,6 +69,8 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1600, help="env steps (x worlds) an iteration")
     parser.add_argument("--seed", type=int, default=0, help="the experiment's seed")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate")
+    parser.add_argument("--cells", type=int, nargs="+", default=[64, 64], help="hidden widths of actor and critic")
+    parser.add_argument("--epochs", type=int, default=4, help="passes over each batch (minibatch iterations)")
     parser.add_argument("--task", default="flat-10x5", help="task of the benchmark suite to score on")
     parser.add_argument("--rounds", type=int, default=100, help="rounds of the scoring runs (task: 1000)")
     parser.add_argument("--eval-seeds", type=int, default=1, help="how many of the task's seeds to score")
@@ -95,21 +97,22 @@ def main() -> None:
     config.max_n_iters = args.iterations
     config.on_policy_collected_frames_per_batch = args.frames
     config.on_policy_n_envs_per_worker = args.worlds
-    config.on_policy_n_minibatch_iters = 8
+    config.on_policy_n_minibatch_iters = args.epochs
     config.on_policy_minibatch_size = max(1, args.frames // 4)
     config.evaluation = False  # scored below by the benchmark's protocol instead
     config.render = False
     config.loggers = ["csv"]
     config.create_json = False
     config.save_folder = str(out / "benchmarl")
-    model = MlpConfig.get_from_yaml()  # Linear-Tanh-Linear-Tanh-Linear, 256 units: exportable
+    model = MlpConfig.get_from_yaml()  # Linear-Tanh-...-Linear (BenchMARL's default): exportable
+    model.num_cells = list(args.cells)
     curve = Curve()
 
     experiment = Experiment(
         task=task,
         algorithm_config=MappoConfig.get_from_yaml(),
         model_config=model,
-        critic_model_config=MlpConfig.get_from_yaml(),
+        critic_model_config=model,
         seed=args.seed,
         config=config,
         callbacks=[curve],

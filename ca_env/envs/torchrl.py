@@ -100,26 +100,31 @@ def state_crops(cells, x0, y0, sum_x, modules, tmap, tx_min, ty_min, out):  # no
         left = (sum_x[b] // modules) - width // 2  # floor division: np.floor(sum_x / modules)
         lo = min(max(x0[b] - left, 0), width)  # columns [lo, hi) lie inside the window
         hi = max(min(x0[b] + ww - left, width), lo)
+        off = left - x0[b]
         for y in range(height):
             row = y0 + y - ty_min
+            inside = y < wh
+            first, last = (lo, hi) if inside else (0, 0)
             for d in range(depth):
                 dst = out[b, d, y]
-                if y < wh:
+                if inside:
                     src = cells[b, d, y]
-                    for x in range(lo, hi):
-                        dst[x] = src[left + x - x0[b]] & 0x7F
-                    first, last = lo, hi
-                else:
-                    first, last = 0, 0
-                for x in range(width):
-                    if first <= x < last:
-                        continue
-                    if row < 0:
-                        dst[x] = 1
-                    elif row >= th:
-                        dst[x] = 0
-                    else:
-                        dst[x] = tmap[row, min(max(left + x - tx_min, 0), tw - 1)]
+                    for x in range(first, last):
+                        dst[x] = src[x + off] & 0x7F
+                for x in range(0, first):
+                    dst[x] = _terrain_at(tmap, row, left + x - tx_min, th, tw)
+                for x in range(last, width):
+                    dst[x] = _terrain_at(tmap, row, left + x - tx_min, th, tw)
+
+
+@nb.njit(inline="always")
+def _terrain_at(tmap, row, col, th, tw):  # noqa: ANN001, ANN202 - numba
+    """``Terrain.obstacles`` at one cell: solid below the map, free above it, edge columns extended."""
+    if row < 0:
+        return 1
+    if row >= th:
+        return 0
+    return tmap[row, min(max(col, 0), tw - 1)]
 
 
 class LatticeTorchRLEnv(EnvBase):
