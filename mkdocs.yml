@@ -77,3 +77,4 @@ nav:
       - runtime.md
       - search.md
       - speed.md
+      - torchrl.md

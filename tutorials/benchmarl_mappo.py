@@ -69,7 +69,9 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1600, help="env steps (x worlds) an iteration")
     parser.add_argument("--seed", type=int, default=0, help="the experiment's seed")
     parser.add_argument("--lr", type=float, default=3e-4, help="Adam learning rate")
-    parser.add_argument("--cells", type=int, nargs="+", default=[64, 64], help="hidden widths of actor and critic")
+    parser.add_argument(
+        "--cells", type=int, nargs="+", default=[64, 64], help="hidden widths of actor and critic"
+    )
     parser.add_argument("--epochs", type=int, default=4, help="passes over each batch (minibatch iterations)")
     parser.add_argument("--task", default="flat-10x5", help="task of the benchmark suite to score on")
     parser.add_argument("--rounds", type=int, default=100, help="rounds of the scoring runs (task: 1000)")
