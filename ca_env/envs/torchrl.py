@@ -135,8 +135,9 @@ class LatticeTorchRLEnv(EnvBase):
     tensors handed out (no copy). ``copy_outputs=True`` (the default) gives each step fresh
     arrays to write into, so what ``rollout`` stacks is never overwritten by a later step;
     ``False`` keeps one preallocated set that every step overwrites in place (valid until the
-    next step or reset), for a loop that consumes each step before the next. ``state=False`` drops the global state.
-    ``seed`` takes effect at the next full reset (``reset()`` without ``_reset`` flags), as
+    next step or reset), for a loop that consumes each step before the next. ``state=False``
+    drops the global state; ``obs_dtype="float32"`` gives observations and state as float32
+    (what BenchMARL's MLPs take). ``seed`` takes effect at the next full reset (``reset()`` without ``_reset`` flags), as
     ``set_seed(s)`` does; world b then plays the stream of (s, b), as in ``make_vec``.
     """
 
@@ -344,7 +345,7 @@ class LatticeTorchRLEnv(EnvBase):
         """(B, N, 9S) bool: the legal actions of every module now (a copy)."""
         return self._buf.tensors["mask"].clone()
 
-    def metrics(self, world: int) -> dict[str, float | int]:
+    def metrics(self, world: int) -> dict[str, float | int | None]:
         """World ``world``'s episode metrics, as the other views put them in ``infos``."""
         return self.lattice.metrics(world)
 
