@@ -24,6 +24,7 @@ import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any, Literal, TypeVar
 
 import numpy as np
@@ -187,6 +188,21 @@ def _one_line(text: str) -> str:
     return f"{title}: {rest}"
 
 
+def cli(main: Callable[[Any], Any], cls: type, argv: list[str] | None = None) -> None:
+    """A script's entry point: its config from the command line, then ``main``; a checkpoint
+    that cannot be used (``--resume`` of a missing, damaged or hostile file) or an input over the
+    memory bound is one line on stderr and exit status 2, not a traceback."""
+    from ca_env.core.limits import MemoryBoundError
+    from ca_env.policies.checkpoint import CheckpointError
+
+    cfg = parse_config(cls, argv)
+    try:
+        main(cfg)
+    except (CheckpointError, MemoryBoundError) as err:
+        print(f"{Path(sys.argv[0]).name or 'train'}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def run_name(cfg: TrainConfig) -> str:
     """cleanrl's run name: env id, experiment, seed and start time."""
     return f"{cfg.env_id.replace('/', '-')}__{cfg.exp_name}__{cfg.seed}__{int(time.time())}"
@@ -300,23 +316,83 @@ def build_model(algo_cls, cfg: TrainConfig, env, tb_dir: str | None):
     # the checkpoint's train_config then records the minibatch size actually used
     cfg.batch_size = minibatch_size(cfg, env.num_envs)
     if cfg.resume:
-        from ca_env.policies.checkpoint import read_checkpoint_config
-
-        meta = read_checkpoint_config(cfg.resume)
-        if meta["env_kwargs"]["obs_range"] != cfg.obs_range:
-            raise ValueError(
-                f"{cfg.resume}: trained with obs_range {meta['env_kwargs']['obs_range']}, --obs-range is {cfg.obs_range}"
-            )
-        # the optimisation settings of this run replace the checkpoint's (e.g. a lower ent_coef)
-        overrides = {
-            k: getattr(cfg, k) for k in ("learning_rate", "ent_coef", "vf_coef", "n_epochs", "batch_size")
-        }
-        return algo_cls.load(cfg.resume, env=env, device="cpu", tensorboard_log=tb_dir, **overrides)
+        return resume_model(algo_cls, cfg, env, tb_dir)
     import torch
 
     model = algo_cls("MlpPolicy", env, tensorboard_log=tb_dir, **ppo_kwargs(cfg, env.num_envs))
     with torch.no_grad():
         model.policy.action_net.bias[0] += cfg.stay_bias  # action 0 is "stay"
+    return model
+
+
+#: settings a resumed run takes from the checkpoint's own training config (``train_config`` in
+#: its ca_env.json): those that define the optimisation problem. The rest (learning rate,
+#: entropy and value weights, epochs, minibatch) are this run's, so a run can continue with,
+#: e.g., a lower ent_coef.
+RESUMED_SETTINGS = ("n_steps", "gamma", "gae_lambda", "clip_range", "net_arch")
+
+
+def resume_model(algo_cls, cfg: TrainConfig, env, tb_dir: str | None):
+    """A model for ``--resume``, rebuilt without SB3's ``load`` (which unpickles the zip's
+    ``data`` member, so a crafted checkpoint would run code): a fresh model of the checkpoint's
+    layout, its policy weights and Adam state read with ``weights_only=True`` through the same
+    bounded readers as ``make_policy``, and its step count from the zip's plain JSON. What is
+    not restored (the RNG streams, the last observation) starts fresh, as a new rollout does."""
+    from ca_env.policies.checkpoint import (
+        CheckpointError,
+        load_torch_weights,
+        read_checkpoint_config,
+        read_sb3_zip,
+        sb3_member,
+        sb3_plain_data,
+    )
+
+    path = Path(cfg.resume)
+    if not path.is_file():
+        raise CheckpointError(f"--resume {path}: no such checkpoint file")
+    meta = read_checkpoint_config(path)
+    if meta["env_kwargs"]["obs_range"] != cfg.obs_range:
+        raise CheckpointError(
+            f"{path}: trained with obs_range {meta['env_kwargs']['obs_range']}, --obs-range is {cfg.obs_range}"
+        )
+    expected = "maskable_ppo" if algo_cls.__name__ == "MaskablePPO" else "ppo"
+    if meta["algo"] != expected:
+        raise CheckpointError(f"{path}: a {meta['algo']} checkpoint; this script resumes {expected} ones")
+    net = read_sb3_zip(path)
+    saved = meta.get("train_config") if isinstance(meta.get("train_config"), dict) else {}
+    for key in RESUMED_SETTINGS:
+        value = saved.get(key)
+        if value is not None and type(value) is type(getattr(cfg, key)):
+            setattr(cfg, key, value)
+    data = sb3_plain_data(path)
+    widths = [int(w) for w in cfg.net_arch.split(",") if w.strip()]
+    model = algo_cls("MlpPolicy", env, tensorboard_log=tb_dir, **ppo_kwargs(cfg, env.num_envs))
+    try:
+        model.policy.load_state_dict(net.state_dict, strict=True)
+    except (RuntimeError, ValueError) as err:
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise CheckpointError(
+            f"{path}: its weights do not fit a {widths} network ({first[:200]}); pass the --net-arch "
+            "it was trained with"
+        ) from None
+    optimizer = load_torch_weights(sb3_member(path, "policy.optimizer.pth"), f"{path}: policy.optimizer.pth")
+    params = [p for group in model.policy.optimizer.param_groups for p in group["params"]]
+    try:
+        state = optimizer["state"]
+        for index, slot in state.items():
+            for name in ("exp_avg", "exp_avg_sq"):
+                if tuple(slot[name].shape) != tuple(params[index].shape):
+                    raise ValueError(f"state {index}.{name} has shape {tuple(slot[name].shape)}")
+        model.policy.optimizer.load_state_dict(optimizer)
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as err:
+        raise CheckpointError(f"{path}: policy.optimizer.pth is not this network's Adam state ({err})") from None
+    for group in model.policy.optimizer.param_groups:  # this run's step size, not the saved one
+        group["lr"] = cfg.learning_rate
+    steps = data.get("num_timesteps", 0)
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+        raise CheckpointError(f"{path}: num_timesteps {steps!r} is not a step count")
+    model.num_timesteps = steps
+    model._n_updates = data.get("_n_updates", 0) if isinstance(data.get("_n_updates"), int) else 0
     return model
 
 

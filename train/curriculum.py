@@ -100,4 +100,4 @@ def main(cfg: Config) -> dict:
 
 
 if __name__ == "__main__":
-    main(common.parse_config(Config))
+    common.cli(main, Config)

@@ -272,4 +272,4 @@ def main(cfg: Config) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    main(common.parse_config(Config))
+    common.cli(main, Config)

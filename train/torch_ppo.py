@@ -575,9 +575,70 @@ def save(trainer: Trainer, cfg: Config, path: Path, report: dict[str, Any]) -> P
     }
     text = json.dumps(meta, indent=2, sort_keys=True)
     actor = {k: v.detach().clone() for k, v in trainer.agent.actor.state_dict().items()}
-    torch.save({"format": TORCH_FORMAT, "meta": text, "actor": actor}, path)
+    critic = {k: v.detach().clone() for k, v in trainer.agent.critic.state_dict().items()}
+    # critic and Adam state make the file resumable (--resume); policies read only the actor
+    blob = {"format": TORCH_FORMAT, "meta": text, "actor": actor, "critic": critic}
+    blob["optim"] = trainer.optim.state_dict()
+    torch.save(blob, path)
     path.with_suffix(".json").write_text(text + "\n", encoding="utf-8")
     return path
+
+
+def resume(trainer: Trainer, cfg: Config) -> None:
+    """Continue from ``cfg.resume`` (a ``.pt`` this script wrote), read like a policy is: with
+    ``weights_only=True`` after the bounded checks of
+    :func:`ca_env.policies.torch_native.read_torch_blob` (no pickled code runs, no tensor larger
+    than its file, no NaN). The actor always; the critic, the Adam state and the step count when
+    the file has them (older files held the actor alone: the critic and Adam then start fresh,
+    and a line says so). A missing or unusable file is an error, never a fresh start."""
+    import torch
+
+    from ca_env.policies.checkpoint import CheckpointError, check_policy_meta, read_json_text
+    from ca_env.policies.torch_native import read_torch_blob
+
+    path = Path(cfg.resume)
+    if not path.is_file():
+        raise CheckpointError(f"--resume {path}: no such checkpoint file")
+    blob = read_torch_blob(path)
+    text = blob.get("meta")
+    meta = check_policy_meta(read_json_text(text if isinstance(text, str) else "", f"{path}: meta"), path)
+    saved = meta["env_kwargs"]
+    for key in ("obs_range", "num_states"):
+        if saved.get(key, 1) != getattr(cfg, key):
+            raise CheckpointError(f"{path}: trained with {key} {saved.get(key, 1)}, this run has {getattr(cfg, key)}")
+
+    def restore(module: Any, state: Any, what: str) -> None:
+        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+            raise CheckpointError(f"{path}: '{what}' must be a dict of tensors")
+        try:
+            module.load_state_dict(state, strict=True)
+        except (RuntimeError, ValueError) as err:
+            first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+            raise CheckpointError(
+                f"{path}: its {what} does not fit a {cfg.net_arch} network ({first[:200]}); pass the "
+                "--net-arch it was trained with"
+            ) from None
+
+    restore(trainer.agent.actor, blob.get("actor"), "actor")
+    if "critic" not in blob or "optim" not in blob:
+        print(f"{path}: holds the actor only; the critic and Adam start fresh", file=sys.stderr)
+        return
+    restore(trainer.agent.critic, blob["critic"], "critic")
+    params = list(trainer.agent.parameters())
+    try:
+        for index, slot in blob["optim"]["state"].items():
+            for name in ("exp_avg", "exp_avg_sq"):
+                if tuple(slot[name].shape) != tuple(params[index].shape):
+                    raise ValueError(f"state {index}.{name} has shape {tuple(slot[name].shape)}")
+        trainer.optim.load_state_dict(blob["optim"])
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as err:
+        raise CheckpointError(f"{path}: 'optim' is not this network's Adam state ({err})") from None
+    for group in trainer.optim.param_groups:  # this run's step size, not the saved one
+        group["lr"] = cfg.learning_rate
+    steps = meta.get("num_timesteps", 0)
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+        raise CheckpointError(f"{path}: num_timesteps {steps!r} is not a step count")
+    trainer.agent_steps = steps
 
 
 def main(cfg: Config) -> dict:
@@ -596,6 +657,8 @@ def main(cfg: Config) -> dict:
         except ImportError:
             print("tensorboard not installed: no TensorBoard logs")
     trainer = Trainer(cfg, writer)
+    if cfg.resume:
+        resume(trainer, cfg)
     per_cycle = cfg.n_steps * trainer.M
     total_updates = max(1, -(-cfg.total_timesteps // per_cycle))
     start = time.perf_counter()
@@ -651,4 +714,4 @@ def main(cfg: Config) -> dict:
 
 
 if __name__ == "__main__":
-    main(common.parse_config(Config))
+    common.cli(main, Config)

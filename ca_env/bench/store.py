@@ -26,6 +26,7 @@ import json
 import os
 import socket
 import sqlite3
+import stat
 import tempfile
 import threading
 import time
@@ -170,7 +171,20 @@ def _expected_tables() -> dict[str, list[tuple[str, str, int]]]:
         con.close()
 
 
+def _expected_objects() -> set[tuple[str, str]]:
+    """(type, name) of every schema object this module creates (tables and their primary-key
+    indexes): a file holding anything else (a trigger, a view, another table or index) was made
+    or edited by something else, and a trigger would act on every write of a normal run."""
+    con = sqlite3.connect(":memory:")
+    try:
+        con.executescript(_SCHEMA + _FAILURES_SCHEMA + _CLAIMS_SCHEMA)
+        return {(t, n) for t, n in con.execute("SELECT type, name FROM sqlite_master")}
+    finally:
+        con.close()
+
+
 _EXPECTED = _expected_tables()
+_EXPECTED_OBJECTS = _expected_objects()
 #: tables a version-1 file must have; the others are added on the first read-write open
 _REQUIRED_TABLES = ("meta", "results")
 #: the storage classes (``typeof``) a value of each declared type may have
@@ -178,7 +192,14 @@ _STORAGE = {"INTEGER": ("integer",), "REAL": ("real", "integer"), "TEXT": ("text
 
 
 def _check_schema(path: Path, con: sqlite3.Connection) -> None:
-    """Refuse missing tables or columns, changed column types, and values of the wrong type."""
+    """Refuse objects this module did not create (triggers, views, other tables or indexes),
+    missing tables or columns, changed column types, and values of the wrong type."""
+    for kind, name in con.execute("SELECT type, name FROM sqlite_master ORDER BY type, name"):
+        if (kind, name) not in _EXPECTED_OBJECTS:
+            raise DatabaseError(
+                f"{path}: holds {kind} {name!r}, which a results database never has (a trigger or view "
+                "would act on every run); left untouched"
+            )
     tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     for name in _REQUIRED_TABLES:
         if name not in tables:
@@ -229,14 +250,36 @@ def _check_schema(path: Path, con: sqlite3.Connection) -> None:
             )
 
 
+def _connect(uri: str) -> sqlite3.Connection:
+    """A connection that runs no function named by the file's schema (``trusted_schema`` off:
+    a belt to the braces of :func:`_check_schema`)."""
+    con = sqlite3.connect(uri, uri=True, timeout=LOCK_TIMEOUT_S)
+    con.execute("PRAGMA trusted_schema = OFF")
+    return con
+
+
+def _check_regular(path: Path) -> None:
+    """Refuse anything but a regular file (a FIFO would block the first read for ever, a device
+    would stream for ever) before opening it."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as exc:
+        raise DatabaseError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    if stat.S_ISDIR(mode):
+        raise DatabaseError(f"{path}: is a directory, not a results database")
+    if not stat.S_ISREG(mode):
+        raise DatabaseError(f"{path}: not a regular file (a FIFO, socket or device), not a results database")
+
+
 def _check_existing(path: Path) -> None:
     """Refuse a file that is not our database, without writing to it (read-only open)."""
+    _check_regular(path)
     with path.open("rb") as fh:
         head = fh.read(100)
     if not head.startswith(_SQLITE_MAGIC):
         raise DatabaseError(f"{path}: not an SQLite database (corrupt or foreign file); left untouched")
     try:
-        con = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=LOCK_TIMEOUT_S)
+        con = _connect(f"{path.resolve().as_uri()}?mode=ro")
     except sqlite3.Error as exc:
         raise DatabaseError(f"{path}: cannot open ({exc}); left untouched") from None
     try:
@@ -327,6 +370,27 @@ def _owner_alive(owner: str) -> bool:
     return True
 
 
+#: the longest lease a claim may have: a claim that ends later than this from now was not written
+#: by a run (runs take LEASE_S = 60 s and renew it), so it is not honoured, and is reported
+MAX_LEASE_S = 3600.0
+
+
+def claim_status(owner: str, expires: float, now: float | None = None) -> str:
+    """Why a claim holds or not: ``live`` (a running process on this host), ``expired``,
+    ``dead`` (this host, process gone), ``impossible expiry`` (ends more than
+    :data:`MAX_LEASE_S` from now), ``other host`` (held until its lease ends: this host cannot
+    tell whether that run still lives)."""
+    now = time.time() if now is None else now
+    if not isinstance(expires, int | float) or expires != expires or expires > now + MAX_LEASE_S:
+        return "impossible expiry"
+    if expires <= now:
+        return "expired"
+    if not _owner_alive(owner):
+        return "dead"
+    host = owner.partition(":")[0]
+    return "live" if host == socket.gethostname() else "other host"
+
+
 class ResultStore:
     """Results of benchmark cells in one SQLite file (created on first use)."""
 
@@ -339,14 +403,21 @@ class ResultStore:
                 _create(self.path)
             except (OSError, sqlite3.Error) as exc:
                 raise DatabaseError(f"{self.path}: cannot create the results database ({exc})") from None
-        if self.path.is_dir():
-            raise DatabaseError(f"{self.path}: is a directory, not a results database")
         _check_existing(self.path)
+        if not readonly and not os.access(self.path, os.W_OK):
+            raise DatabaseError(f"{self.path}: read-only file; open it with `ca-env bench show` or make it writable")
+        if not readonly and not os.access(self.path.resolve().parent, os.W_OK | os.X_OK):
+            raise DatabaseError(
+                f"{self.path}: its directory is read-only (SQLite writes a journal beside the file)"
+            )
         uri = f"{self.path.resolve().as_uri()}?mode={'ro' if readonly else 'rw'}"
-        self.con = sqlite3.connect(uri, uri=True, timeout=LOCK_TIMEOUT_S)
-        if not readonly:
-            # files written before these tables existed gain them here (after the checks)
-            self.con.executescript(_FAILURES_SCHEMA + _CLAIMS_SCHEMA)
+        try:
+            self.con = _connect(uri)
+            if not readonly:
+                # files written before these tables existed gain them here (after the checks)
+                self.con.executescript(_FAILURES_SCHEMA + _CLAIMS_SCHEMA)
+        except sqlite3.Error as exc:
+            raise DatabaseError(f"{self.path}: cannot open for writing ({exc}); left untouched") from None
 
     def close(self) -> None:
         self.con.close()
@@ -451,7 +522,10 @@ class ResultStore:
                     "SELECT owner, expires FROM claims WHERE policy = ? AND suite = ? AND task = ? AND seed = ?",
                     key,
                 ).fetchone()
-                if held is not None and held[0] != owner and held[1] > now and _owner_alive(held[0]):
+                if held is not None and held[0] != owner and claim_status(held[0], held[1], now) in (
+                    "live",
+                    "other host",
+                ):
                     continue
                 self.con.execute(
                     "INSERT OR REPLACE INTO claims (policy, suite, task, seed, owner, expires) "
@@ -480,6 +554,36 @@ class ResultStore:
                     "DELETE FROM claims WHERE owner = ? AND policy = ? AND suite = ? AND task = ? AND seed = ?",
                     (owner, cell[0], suite, cell[1], cell[2]),
                 )
+
+    def claims(self) -> list[dict[str, Any]]:
+        """Every claim with its :func:`claim_status` (none for a file older than the table)."""
+        has_table = self.con.execute(
+            "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'claims'"
+        ).fetchone()
+        if has_table is None:
+            return []
+        now = time.time()
+        rows = self.con.execute(
+            "SELECT policy, suite, task, seed, owner, expires FROM claims ORDER BY owner, policy, task, seed"
+        )
+        keys = ("policy", "suite", "task", "seed", "owner", "expires")
+        out = []
+        for values in rows:
+            row = dict(zip(keys, values, strict=True))
+            row["status"] = claim_status(row["owner"], row["expires"], now)
+            out.append(row)
+        return out
+
+    def clear_claims(self, statuses: Iterable[str]) -> int:
+        """Delete the claims whose :func:`claim_status` is one of ``statuses``; returns how many."""
+        wanted = set(statuses)
+        doomed = [c for c in self.claims() if c["status"] in wanted]
+        with self.con:
+            self.con.executemany(
+                "DELETE FROM claims WHERE policy = ? AND suite = ? AND task = ? AND seed = ? AND owner = ?",
+                [(c["policy"], c["suite"], c["task"], c["seed"], c["owner"]) for c in doomed],
+            )
+        return len(doomed)
 
     def failures(self, suite: str | None = None) -> list[dict[str, Any]]:
         """The failed cells (none for a file older than the table, opened read-only)."""

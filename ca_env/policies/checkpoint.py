@@ -24,6 +24,7 @@ import json
 import math
 import pickle
 import re
+import struct
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,11 +81,41 @@ def _read_member(archive: zipfile.ZipFile, name: str, cap: int, path: Path) -> b
         raise CheckpointError(str(err)) from None
 
 
-def _read_json(data: bytes, what: str) -> Any:
+#: deepest nesting of arrays and objects a JSON member may have (the project's own are < 10 deep)
+MAX_JSON_DEPTH = 64
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+
+
+def json_depth(data: bytes) -> int:
+    """How deeply ``data``'s arrays and objects nest, counted without parsing (strings skipped),
+    so a ``[[[[...`` bomb is refused before the parser recurses into it."""
+    bare = np.frombuffer(_JSON_STRING.sub(b'""', data), dtype=np.uint8)
+    depth = deepest = 0
+    for start in range(0, bare.size, 1 << 20):  # in pieces: the running sums stay small
+        part = bare[start : start + (1 << 20)]
+        steps = np.isin(part, (ord("["), ord("{"))).astype(np.int32) - np.isin(part, (ord("]"), ord("}")))
+        running = depth + np.cumsum(steps, dtype=np.int64)
+        if running.size:
+            deepest, depth = max(deepest, int(running.max())), int(running[-1])
+    return deepest
+
+
+def _read_json(data: bytes | str, what: str) -> Any:
+    """JSON text, refused in one line when it is not JSON or nests deeper than :data:`MAX_JSON_DEPTH`."""
+    raw = data.encode("utf-8", "surrogatepass") if isinstance(data, str) else data
+    depth = json_depth(raw)
+    if depth > MAX_JSON_DEPTH:
+        raise CheckpointError(f"{what} nests {depth} levels deep, more than the {MAX_JSON_DEPTH} allowed")
     try:
-        return json.loads(data.decode("utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
-        raise CheckpointError(f"{what} is not JSON ({err})") from None
+        return json.loads(raw.decode("utf-8"))
+    except (ValueError, UnicodeDecodeError, RecursionError) as err:
+        raise CheckpointError(f"{what} is not JSON ({str(err)[:200]})") from None
+
+
+def read_json_text(text: str | bytes, what: str) -> Any:
+    """JSON from an untrusted file, its nesting bounded (:data:`MAX_JSON_DEPTH`): one
+    :class:`CheckpointError` line for anything that is not JSON."""
+    return _read_json(text, what)
 
 
 def read_checkpoint_config(path: str | Path) -> dict[str, Any]:
@@ -174,9 +205,25 @@ def _described(data: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
     return value
 
 
+#: longest text description read with ``ast.literal_eval`` (a shape or a count is a few bytes;
+#: the parser takes some hundred times the text's size)
+MAX_LITERAL_CHARS = 4096
+
+
 def _literal(text: Any, what: str, path: Path) -> Any:
+    if isinstance(text, list):  # SB3 writes a shape as a JSON list: parsed already, only sized here
+        if len(text) > 32:
+            raise CheckpointError(f"{path}: {what} has {len(text)} entries, more than 32")
+        return text
+    if not isinstance(text, str | int) or isinstance(text, bool):
+        raise CheckpointError(f"{path}: {what} is described by a {type(text).__name__}, not text")
+    text = str(text)
+    if len(text) > MAX_LITERAL_CHARS:
+        raise CheckpointError(
+            f"{path}: {what} is described by {len(text)} characters, more than the {MAX_LITERAL_CHARS} allowed"
+        )
     try:
-        return ast.literal_eval(str(text))
+        return ast.literal_eval(text)
     except (ValueError, SyntaxError, MemoryError, RecursionError):
         raise CheckpointError(f"{path}: cannot read {what} {str(text)[:80]!r}") from None
 
@@ -207,6 +254,8 @@ def read_sb3_zip(path: str | Path) -> Sb3Network:
     import torch
 
     path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
     try:
         with zipfile.ZipFile(path) as archive:
             data = _read_data(archive, path)
@@ -215,7 +264,7 @@ def read_sb3_zip(path: str | Path) -> Sb3Network:
                 check_bytes(3 * info.file_size, f"{path}: weights 'policy.pth'")
             except MemoryBoundError as err:
                 raise CheckpointError(str(err)) from None
-            weights = _read_member(archive, "policy.pth", max(info.file_size, 1), path)
+            weights = _read_member(archive, "policy.pth", MAX_WEIGHTS_BYTES, path)
     except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, KeyError) as err:
         raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from None
     module, name = _policy_class_of(data, path)
@@ -252,12 +301,7 @@ def read_sb3_zip(path: str | Path) -> Sb3Network:
             raise CheckpointError(
                 f"{path}: activation {kwargs['activation_fn']} is not one of {', '.join(ACTIVATIONS)}"
             )
-    try:
-        state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises many kinds on damaged or pickled-code weights
-        raise CheckpointError(
-            f"{path}: policy.pth is not plain weights ({type(err).__name__}: {str(err)[:200]})"
-        ) from None
+    state = load_torch_weights(weights, f"{path}: policy.pth")
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{path}: policy.pth is not a state dict of tensors")
     return Sb3Network(
@@ -270,6 +314,35 @@ def read_sb3_zip(path: str | Path) -> Sb3Network:
         activation=activation,
         state_dict=state,
     )
+
+
+def sb3_member(path: str | Path, name: str, cap: int | None = None) -> bytes:
+    """One member of an SB3 zip (e.g. ``policy.optimizer.pth``), size-checked and read with a
+    cap (``MAX_WEIGHTS_BYTES`` and the memory bound)."""
+    path = Path(path)
+    cap = MAX_WEIGHTS_BYTES if cap is None else cap
+    try:
+        with zipfile.ZipFile(path) as archive:
+            if name not in archive.namelist():
+                raise CheckpointError(f"{path}: no member {name!r}")
+            try:
+                check_bytes(3 * archive.getinfo(name).file_size, f"{path}: member {name!r}")
+            except MemoryBoundError as err:
+                raise CheckpointError(str(err)) from None
+            return _read_member(archive, name, cap, path)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError) as err:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from None
+
+
+def sb3_plain_data(path: str | Path) -> dict[str, Any]:
+    """The plain JSON values of an SB3 zip's ``data`` member (step counts, settings); the
+    pickled fields stay unread text."""
+    path = Path(path)
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return _read_data(archive, path)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, KeyError) as err:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({err})") from None
 
 
 def write_checkpoint_meta(path: str | Path, meta: dict[str, Any]) -> Path:
@@ -315,9 +388,37 @@ RLLIB_MODULE_STATE = Path("learner_group", "learner", "rl_module", "shared", "mo
 MAX_WEIGHTS_BYTES = 256 * 1024**2
 
 
-class _ArraysOnly(pickle.Unpickler):
-    """Unpickles a (nested) dict of numpy arrays and nothing else: any other global, the way a
-    pickle runs code, is refused before it is looked up."""
+#: the dtype kinds an array of weights may have (bool, integers, floats): no objects, records,
+#: strings or dates, whose unpickling builds Python objects per element or reads fields
+_WEIGHT_KINDS = "biuf"
+
+
+class _NotAnArray:
+    """Stands for ``numpy.ndarray`` in a pickle: only ``_reconstruct`` may take it (calling
+    ``ndarray(shape)`` directly would allocate whatever shape the pickle names)."""
+
+
+def _plain_dtype(value: Any, what: str) -> np.dtype:
+    if not isinstance(value, np.dtype) or value.kind not in _WEIGHT_KINDS or value.fields is not None:
+        raise pickle.UnpicklingError(f"refused {what} {value!r} (only numeric arrays may be stored)")
+    if value.subdtype is not None:
+        raise pickle.UnpicklingError(f"refused sub-array dtype {value!r}")
+    return value
+
+
+def _shape_of(shape: Any, what: str) -> tuple[int, ...]:
+    if not isinstance(shape, tuple) or len(shape) > 32 or not all(_is_int(n) and n >= 0 for n in shape):
+        raise pickle.UnpicklingError(f"refused {what} {shape!r}")
+    return shape
+
+
+class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
+    """Unpickles a (nested) dict of numeric numpy arrays and nothing else. Every global is
+    replaced by a checked stand-in before anything calls it (any other global, the way a pickle
+    runs code, is refused before it is looked up), and BUILD is admitted only on a dtype or an
+    array being rebuilt, with the array's bytes counted against ``budget`` before numpy copies
+    them: no object dtype, no declared size beyond its data (the pure-Python unpickler, so that
+    BUILD can be checked: these files are a few hundred kB)."""
 
     ALLOWED = frozenset(
         {
@@ -331,10 +432,109 @@ class _ArraysOnly(pickle.Unpickler):
         }
     )
 
+    def __init__(self, fh: Any, budget: int) -> None:
+        super().__init__(fh)
+        self.budget = budget
+        self.dispatch = dict(self.dispatch)
+        self.dispatch[pickle.BUILD[0]] = _ArraysOnly._load_build
+
+    def _spend(self, nbytes: int) -> None:
+        self.budget -= nbytes
+        if self.budget < 0:
+            raise pickle.UnpicklingError("the arrays hold more bytes than the file and the memory bound allow")
+
+    def _dtype(self, obj: Any, align: Any = False, copy: Any = True) -> np.dtype:
+        if not isinstance(obj, str) or len(obj) > 8 or not isinstance(align, bool) or not isinstance(copy, bool):
+            raise pickle.UnpicklingError(f"refused dtype({obj!r:.40})")
+        try:
+            made = np.dtype(obj, align=align, copy=copy)
+        except (TypeError, ValueError) as err:
+            raise pickle.UnpicklingError(f"refused dtype({obj!r}): {err}") from None
+        return _plain_dtype(made, "dtype")
+
+    def _reconstruct(self, cls: Any, shape: Any, code: Any) -> np.ndarray:
+        if cls is not _NotAnArray or not isinstance(code, bytes | str) or math.prod(_shape_of(shape, "shape")) > 0:
+            raise pickle.UnpicklingError("refused an array rebuilt other than numpy pickles it")
+        try:
+            from numpy._core.multiarray import _reconstruct
+        except ImportError:  # numpy < 2
+            from numpy.core.multiarray import _reconstruct  # type: ignore[no-redef]
+        return _reconstruct(np.ndarray, shape, code)
+
+    def _frombuffer(self, buf: Any, dtype: Any, shape: Any, order: Any) -> np.ndarray:
+        dtype = _plain_dtype(dtype, "dtype")
+        shape = _shape_of(shape, "shape")
+        raw = bytes(buf.raw() if isinstance(buf, pickle.PickleBuffer) else buf) if isinstance(
+            buf, bytes | bytearray | pickle.PickleBuffer
+        ) else None
+        if raw is None or len(raw) != math.prod(shape) * dtype.itemsize or order not in ("C", "F"):
+            raise pickle.UnpicklingError(f"refused an array of shape {shape} whose data does not fit it")
+        self._spend(len(raw))
+        return np.frombuffer(raw, dtype=dtype).reshape(shape, order=order).copy(order="C")
+
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) not in self.ALLOWED:
             raise pickle.UnpicklingError(f"refused global {module}.{name} (only numpy arrays may be stored)")
-        return super().find_class(module, name)
+        if name == "OrderedDict":
+            from collections import OrderedDict
+
+            return OrderedDict
+        return {"dtype": self._dtype, "ndarray": _NotAnArray, "_frombuffer": self._frombuffer}.get(
+            name, self._reconstruct
+        )
+
+    def _load_build(self) -> None:
+        state = self.stack.pop()
+        inst = self.stack[-1]
+        if isinstance(inst, np.dtype):
+            if not (isinstance(state, tuple) and len(state) in (8, 9) and state[2:5] == (None, None, None)):
+                raise pickle.UnpicklingError("refused the state of a dtype that is not a plain number type")
+            try:
+                inst.__setstate__(state)
+            except (ValueError, TypeError, SystemError) as err:
+                raise pickle.UnpicklingError(f"refused the state of a dtype ({err})") from None
+            _plain_dtype(inst, "dtype")
+        elif isinstance(inst, np.ndarray) and inst.size == 0 and inst.base is None:
+            if not (isinstance(state, tuple) and len(state) == 5):
+                raise pickle.UnpicklingError("refused the state of an array")
+            _version, shape, dtype, fortran, raw = state
+            shape = _shape_of(shape, "array shape")
+            dtype = _plain_dtype(dtype, "array dtype")
+            if not isinstance(raw, bytes) or len(raw) != math.prod(shape) * dtype.itemsize:
+                raise pickle.UnpicklingError(f"refused an array of shape {shape} whose data does not fit it")
+            if not isinstance(fortran, bool):
+                raise pickle.UnpicklingError("refused the state of an array")
+            self._spend(len(raw))
+            try:
+                inst.__setstate__(state)
+            except (ValueError, TypeError, SystemError) as err:
+                raise pickle.UnpicklingError(f"refused the state of an array ({err})") from None
+        else:
+            raise pickle.UnpicklingError(f"refused BUILD on {type(inst).__name__} (only arrays are stored)")
+
+
+def read_arrays_pickle(path: Path, max_size: int = MAX_WEIGHTS_BYTES) -> Any:
+    """A pickle of (nested dicts, lists and tuples of) numeric numpy arrays and plain values,
+    read by :class:`_ArraysOnly`: no code runs, no object dtype, and the arrays' bytes are
+    bounded by the file's size and ``CA_ENV_MAX_BYTES`` before numpy copies them."""
+    from ca_env.core.limits import max_bytes
+
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such file")
+    size = path.stat().st_size
+    if size > max_size:
+        raise CheckpointError(f"{path}: larger than {max_size} bytes")
+    try:
+        check_bytes(4 * size, f"{path}: arrays")
+        with path.open("rb") as fh:
+            return _ArraysOnly(io.BytesIO(fh.read(size + 1)), budget=min(size, max_bytes())).load()
+    except MemoryBoundError as err:
+        raise CheckpointError(str(err)) from None
+    except (
+        pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError,
+        SystemError, RecursionError, OverflowError, struct.error,
+    ) as err:  # fmt: skip
+        raise CheckpointError(f"{path}: not a plain dict of arrays ({str(err)[:200]})") from None
 
 
 @dataclass(frozen=True)
@@ -372,17 +572,14 @@ def read_rllib_checkpoint(path: str | Path) -> tuple[dict[str, Any], RLlibNetwor
     weights_file = path / RLLIB_MODULE_STATE
     if not weights_file.is_file():
         raise CheckpointError(f"{path}: no {RLLIB_MODULE_STATE} (the shared module's weights)")
-    if weights_file.stat().st_size > MAX_WEIGHTS_BYTES:
-        raise CheckpointError(f"{weights_file}: larger than {MAX_WEIGHTS_BYTES} bytes")
-    try:
-        with weights_file.open("rb") as fh:
-            state = _ArraysOnly(fh).load()
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as err:
-        raise CheckpointError(f"{weights_file}: not a plain dict of arrays ({err})") from None
+    state = read_arrays_pickle(weights_file)
     if not isinstance(state, dict) or not all(
         isinstance(k, str) and isinstance(v, np.ndarray) for k, v in state.items()
     ):
         raise CheckpointError(f"{weights_file}: not a dict of named arrays")
+    bad = [k for k, v in state.items() if v.dtype.kind == "f" and not np.isfinite(v).all()]
+    if bad:
+        raise CheckpointError(f"{weights_file}: {bad[0]} holds NaN or infinite values")
     activation = str(meta.get("fcnet_activation", "tanh"))
     if activation not in RLLIB_ACTIVATIONS:
         raise CheckpointError(
@@ -393,3 +590,211 @@ def read_rllib_checkpoint(path: str | Path) -> tuple[dict[str, Any], RLlibNetwor
 
 #: RLlib activation names the numpy forward pass knows
 RLLIB_ACTIVATIONS = ("tanh", "relu", "linear")
+
+
+# ----------------------------------------------------------------------------- torch archives
+#: bytes per element of the storage types ``torch.save`` names in its pickle
+_STORAGE_ITEMSIZE = {
+    "DoubleStorage": 8, "FloatStorage": 4, "HalfStorage": 2, "BFloat16Storage": 2,
+    "LongStorage": 8, "IntStorage": 4, "ShortStorage": 2, "CharStorage": 1, "ByteStorage": 1,
+    "BoolStorage": 1, "UntypedStorage": 1,
+}  # fmt: skip
+#: globals a weights file may name (anything else is refused before torch reads the file)
+_TORCH_GLOBALS = frozenset(
+    {
+        ("collections", "OrderedDict"),
+        ("torch._utils", "_rebuild_tensor_v2"),
+        ("torch._utils", "_rebuild_tensor_v3"),
+        ("torch._utils", "_rebuild_parameter"),
+        *(("torch", name) for name in _STORAGE_ITEMSIZE),
+        *(("torch", name) for name in ("float32", "float64", "float16", "bfloat16", "int64", "int32")),
+    }
+)
+#: most bytes of a torch archive's pickle (``data.pkl``: names and shapes, a few kB here)
+MAX_TORCH_PICKLE_BYTES = 16 * 1024**2
+
+
+class _Inert:
+    """What the dry pass builds in place of every object: accepts any state, holds nothing."""
+
+    def __setstate__(self, state: Any) -> None:
+        pass
+
+    def __setitem__(self, key: Any, value: Any) -> None:
+        pass
+
+    def append(self, value: Any) -> None:
+        pass
+
+    def extend(self, values: Any) -> None:
+        pass
+
+
+@dataclass(frozen=True)
+class _StorageRef:
+    key: str
+    itemsize: int
+    numel: int
+
+
+class _Global:
+    """A global named by the pickle, never looked up: calling it records what a tensor would be."""
+
+    def __init__(self, module: str, name: str, tensors: list[tuple[Any, ...]]) -> None:
+        self.module, self.name, self.tensors = module, name, tensors
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        if self.name in ("_rebuild_tensor_v2", "_rebuild_tensor_v3"):
+            self.tensors.append(args[:4])
+        return _Inert()
+
+
+class _DryTorchPickle(pickle.Unpickler):
+    """Reads a torch archive's ``data.pkl`` without resolving any global or reading any storage:
+    collects each storage's declared size and each tensor's (storage, offset, size, stride)."""
+
+    def __init__(self, fh: Any, where: str) -> None:
+        super().__init__(fh)
+        self.where = where
+        self.storages: list[_StorageRef] = []
+        self.tensors: list[tuple[Any, ...]] = []
+
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in _TORCH_GLOBALS:
+            raise CheckpointError(
+                f"{self.where} is not plain weights (refused global {module}.{name}: only tensors may be stored)"
+            )
+        return _Global(module, name, self.tensors)
+
+    def persistent_load(self, pid: Any) -> Any:
+        if not (
+            isinstance(pid, tuple)
+            and len(pid) == 5
+            and pid[0] == "storage"
+            and isinstance(pid[1], _Global)
+            and pid[1].name in _STORAGE_ITEMSIZE
+            and isinstance(pid[2], str)
+            and _is_int(pid[4])
+            and pid[4] >= 0
+        ):
+            raise CheckpointError(f"{self.where}: a storage reference that torch.save does not write")
+        ref = _StorageRef(pid[2], _STORAGE_ITEMSIZE[pid[1].name], pid[4])
+        self.storages.append(ref)
+        return ref
+
+
+def _contiguous_strides(size: tuple[int, ...]) -> tuple[int, ...]:
+    strides, step = [], 1
+    for n in reversed(size):
+        strides.append(step)
+        step *= max(n, 1)
+    return tuple(reversed(strides))
+
+
+def check_torch_archive(blob: bytes, where: str) -> int:
+    """Refuse a ``torch.save`` archive that would make ``torch.load`` allocate more than the file
+    holds or hand out views that are not plain weights, before torch reads it: members must be
+    stored (not deflated: torch.save never compresses, and an inflated record is unbounded), every
+    storage exactly the bytes of its record, every tensor a contiguous, non-overlapping view of
+    its storage (no stride 0). Returns the total element count of the tensors."""
+    if not zipfile.is_zipfile(io.BytesIO(blob)):
+        raise CheckpointError(f"{where}: not a torch zip archive (the format torch.save has written since 1.6)")
+    try:
+        with zipfile.ZipFile(io.BytesIO(blob)) as archive:
+            infos = archive.infolist()
+            for info in infos:
+                if info.compress_type != zipfile.ZIP_STORED or info.compress_size != info.file_size:
+                    raise CheckpointError(
+                        f"{where}: member {info.filename!r} is compressed (torch.save stores its records "
+                        "as they are; an inflated record could outgrow the file)"
+                    )
+            pickles = [i for i in infos if i.filename.endswith("/data.pkl") and i.filename.count("/") == 1]
+            if len(pickles) != 1:
+                raise CheckpointError(f"{where}: not a torch archive (no single <name>/data.pkl)")
+            root = pickles[0].filename[: -len("data.pkl")]
+            if pickles[0].file_size > MAX_TORCH_PICKLE_BYTES:
+                raise CheckpointError(f"{where}: its pickle is larger than {MAX_TORCH_PICKLE_BYTES} bytes")
+            dry = _DryTorchPickle(io.BytesIO(archive.read(pickles[0])), where)
+            try:
+                dry.load()
+            except CheckpointError:
+                raise
+            except Exception as err:  # noqa: BLE001 - a damaged pickle fails in many ways
+                raise CheckpointError(f"{where}: unreadable torch pickle ({type(err).__name__}: {err})") from None
+            sizes = {i.filename: i.file_size for i in infos}
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError) as err:
+        raise CheckpointError(f"{where}: unreadable torch archive ({err})") from None
+    declared: dict[str, _StorageRef] = {}
+    for ref in dry.storages:
+        record = f"{root}data/{ref.key}"
+        if record not in sizes:
+            raise CheckpointError(f"{where}: storage {ref.key!r} has no record in the archive")
+        if sizes[record] != ref.numel * ref.itemsize:
+            raise CheckpointError(
+                f"{where}: storage {ref.key!r} declares {ref.numel * ref.itemsize} bytes but its record "
+                f"holds {sizes[record]} (a larger storage would be uninitialised memory)"
+            )
+        declared[ref.key] = ref
+    total = 0
+    for args in dry.tensors:
+        storage, offset, size, stride = (tuple(args) + (None,) * 4)[:4]
+        if not (
+            isinstance(storage, _StorageRef)
+            and _is_int(offset)
+            and offset >= 0
+            and isinstance(size, tuple)
+            and isinstance(stride, tuple)
+            and len(size) == len(stride)
+            and all(_is_int(n) and n >= 0 for n in size + stride)
+        ):
+            raise CheckpointError(f"{where}: a tensor record that torch.save does not write")
+        numel = math.prod(size)
+        kept = tuple(s for n, s in zip(size, stride, strict=True) if n > 1)
+        wanted = tuple(s for n, s in zip(size, _contiguous_strides(size), strict=True) if n > 1)
+        if numel and kept != wanted:
+            raise CheckpointError(
+                f"{where}: a tensor of size {list(size)} has strides {list(stride)}: not a plain "
+                "contiguous array of weights (a stride-0 or overlapping view)"
+            )
+        if numel and offset + numel > storage.numel:
+            raise CheckpointError(f"{where}: a tensor of size {list(size)} runs past its storage")
+        total += numel
+    return total
+
+
+def load_torch_weights(blob: bytes, where: str) -> Any:
+    """``torch.load(..., weights_only=True)`` of ``blob`` after :func:`check_torch_archive`, with
+    the loaded tensors checked again (contiguous, finite): a file of NaN or infinite weights is
+    refused here, in one line, not when a policy built from it acts."""
+    import torch
+
+    numel = check_torch_archive(blob, where)
+    try:
+        check_bytes(16 * numel, f"{where}: weights ({numel} numbers)")
+    except MemoryBoundError as err:
+        raise CheckpointError(str(err)) from None
+    try:
+        state = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001 - torch raises many kinds on damaged or pickled-code weights
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise CheckpointError(f"{where}: not plain weights ({type(err).__name__}: {first[:200]})") from None
+    _check_tensors(state, where)
+    return state
+
+
+def _check_tensors(value: Any, where: str, name: str = "", depth: int = 0) -> None:
+    import torch
+
+    if depth > 16:
+        raise CheckpointError(f"{where}: nested more than 16 levels deep")
+    if isinstance(value, torch.Tensor):
+        if value.layout != torch.strided or not value.is_contiguous():
+            raise CheckpointError(f"{where}: tensor {name or '?'} is not a plain contiguous array")
+        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"{where}: tensor {name or '?'} holds NaN or infinite values")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_tensors(v, where, f"{name}.{k}" if name else str(k), depth + 1)
+    elif isinstance(value, list | tuple):
+        for k, v in enumerate(value):
+            _check_tensors(v, where, f"{name}[{k}]", depth + 1)

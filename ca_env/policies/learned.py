@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ca_env.core.geometry import MODULE, NUM_ACTIONS
+from ca_env.core.limits import MemoryBoundError, check_bytes
 from ca_env.core.local import safe_move_masks
 from ca_env.policies.base import Decision, Policy
 from ca_env.policies.checkpoint import (
@@ -74,6 +75,19 @@ def mlp_layers(
         for k in weights
         if k.startswith(prefix) and k.endswith(".weight") and k[len(prefix) : -len(".weight")].isdigit()
     )
+    for i in idx:
+        for part in ("weight", "bias"):
+            array = weights.get(f"{prefix}{i}.{part}")
+            if array is not None and (
+                not isinstance(array, np.ndarray) or array.dtype.kind not in "biuf" or not array.flags.c_contiguous
+            ):
+                raise CheckpointError(f"{where}: {prefix}{i}.{part} is not a plain numeric array")
+    try:
+        check_bytes(
+            sum(8 * np.size(weights[k]) for k in weights if k.startswith(prefix)), f"{where}: the layers"
+        )
+    except MemoryBoundError as err:
+        raise CheckpointError(str(err)) from None
     try:
         layers = tuple(
             (
@@ -84,6 +98,8 @@ def mlp_layers(
         )
     except KeyError as err:
         raise CheckpointError(f"{where}: layer without a bias ({err})") from None
+    if not all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in layers):
+        raise CheckpointError(f"{where}: the weights of {prefix.rstrip('.') or 'the actor'} hold NaN or infinite values")
     shapes_ok = all(w.ndim == 2 and b.shape == (w.shape[0],) for w, b in layers)
     if not shapes_ok or any(
         nxt[0].shape[1] != w.shape[0] for (w, _), nxt in zip(layers, layers[1:], strict=False)

@@ -17,12 +17,18 @@ module built from the file. ``make_policy("x.pt")`` loads one (registered in
 
 from __future__ import annotations
 
-import io
-import json
 from pathlib import Path
 from typing import Any
 
-from ca_env.policies.checkpoint import MAX_WEIGHTS_BYTES, CheckpointError, check_policy_meta
+from ca_env.core.limits import MemoryBoundError, check_bytes
+from ca_env.policies.checkpoint import (
+    MAX_JSON_BYTES,
+    MAX_WEIGHTS_BYTES,
+    CheckpointError,
+    check_policy_meta,
+    load_torch_weights,
+    read_json_text,
+)
 from ca_env.policies.learned import LearnedPolicy, RLlibActor, mlp_layers
 
 #: the "format" key of a torch-native checkpoint
@@ -31,26 +37,37 @@ TORCH_FORMAT = "ca_env-torch-v1"
 TORCH_ALGO = "torch_ppo"
 
 
+def read_torch_blob(path: str | Path) -> dict[str, Any]:
+    """The checked dict of a ``.pt`` checkpoint (format, meta text, tensors), read without
+    unpickling code and bounded before torch allocates (see
+    :func:`ca_env.policies.checkpoint.load_torch_weights`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    size = path.stat().st_size
+    if size > MAX_WEIGHTS_BYTES:
+        raise CheckpointError(f"{path}: larger than {MAX_WEIGHTS_BYTES} bytes")
+    try:
+        check_bytes(2 * size, f"{path}: checkpoint")
+    except MemoryBoundError as err:
+        raise CheckpointError(str(err)) from None
+    with path.open("rb") as fh:
+        blob = load_torch_weights(fh.read(size + 1), str(path))
+    if not isinstance(blob, dict) or blob.get("format") != TORCH_FORMAT:
+        raise CheckpointError(f"{path}: expected a dict with format {TORCH_FORMAT!r}")
+    return blob
+
+
 def read_torch_checkpoint(path: str | Path) -> tuple[dict[str, Any], RLlibActor]:
     """(meta, numpy actor) of a ``.pt`` checkpoint; anything malformed raises CheckpointError."""
     import torch
 
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    if path.stat().st_size > MAX_WEIGHTS_BYTES:
-        raise CheckpointError(f"{path}: larger than {MAX_WEIGHTS_BYTES} bytes")
-    try:
-        blob = torch.load(io.BytesIO(path.read_bytes()), map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001 - torch raises many kinds for a bad or hostile file
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise CheckpointError(f"{path}: not a torch-native checkpoint ({first[:300]})") from None
-    if not isinstance(blob, dict) or blob.get("format") != TORCH_FORMAT:
-        raise CheckpointError(f"{path}: expected a dict with format {TORCH_FORMAT!r}")
-    try:
-        meta = json.loads(blob.get("meta", ""))
-    except (TypeError, ValueError) as err:
-        raise CheckpointError(f"{path}: unreadable meta ({err})") from None
+    blob = read_torch_blob(path)
+    text = blob.get("meta", "")
+    if not isinstance(text, str) or len(text) > MAX_JSON_BYTES:
+        raise CheckpointError(f"{path}: meta must be JSON text of at most {MAX_JSON_BYTES} bytes")
+    meta = read_json_text(text, f"{path}: meta")
     if not isinstance(meta, dict):
         raise CheckpointError(f"{path}: meta must be a JSON object")
     meta = check_policy_meta(meta, path)
