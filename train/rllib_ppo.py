@@ -207,6 +207,30 @@ def _summary(result: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def resume(algo, cfg: Config) -> None:
+    """Continue from ``cfg.resume`` without RLlib's ``restore_from_path``, which unpickles every
+    state file of the directory (so a crafted checkpoint would run code): the module weights,
+    Adam state, counters and metrics are read by the numpy-only unpickler that ``make_policy``
+    uses (:func:`ca_env.policies.checkpoint.read_rllib_state`) and handed to
+    ``Algorithm.set_state``, which syncs the weights to the env runners."""
+    from ca_env.policies.checkpoint import CheckpointError, read_rllib_checkpoint, read_rllib_state
+
+    path = Path(cfg.resume)
+    if not path.is_dir():
+        raise CheckpointError(f"--resume {path}: no such checkpoint directory")
+    meta, _ = read_rllib_checkpoint(path)  # the same checks as a policy (settings, weights, NaN)
+    if meta["env_kwargs"]["obs_range"] != cfg.obs_range:
+        raise CheckpointError(
+            f"{path}: trained with obs_range {meta['env_kwargs']['obs_range']}, --obs-range is {cfg.obs_range}"
+        )
+    state = read_rllib_state(path)
+    try:
+        algo.set_state(state)
+    except (KeyError, ValueError, TypeError, RuntimeError, AttributeError) as err:
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        raise CheckpointError(f"{path}: its state does not fit this run's algorithm ({first[:200]})") from None
+
+
 def main(cfg: Config) -> dict[str, Any]:
     import ray
     import torch
@@ -235,7 +259,7 @@ def main(cfg: Config) -> dict[str, Any]:
     algo = algo_config(cfg).build_algo()
     try:
         if cfg.resume:
-            algo.restore_from_path(str(Path(cfg.resume).resolve()))
+            resume(algo, cfg)
         start = time.perf_counter()
         history: list[dict[str, float]] = []
         for it in range(1, cfg.iterations + 1):

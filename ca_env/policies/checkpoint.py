@@ -429,6 +429,8 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
             ("numpy.core.numeric", "_frombuffer"),
             ("numpy._core.multiarray", "_reconstruct"),
             ("numpy.core.multiarray", "_reconstruct"),
+            ("numpy._core.multiarray", "scalar"),
+            ("numpy.core.multiarray", "scalar"),
         }
     )
 
@@ -472,6 +474,12 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
         self._spend(len(raw))
         return np.frombuffer(raw, dtype=dtype).reshape(shape, order=order).copy(order="C")
 
+    def _scalar(self, dtype: Any, data: Any = None) -> Any:
+        dtype = _plain_dtype(dtype, "scalar dtype")
+        if not isinstance(data, bytes) or len(data) != dtype.itemsize:
+            raise pickle.UnpicklingError("refused a numpy scalar whose data does not fit its dtype")
+        return np.frombuffer(data, dtype=dtype)[0]
+
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) not in self.ALLOWED:
             raise pickle.UnpicklingError(f"refused global {module}.{name} (only numpy arrays may be stored)")
@@ -479,9 +487,14 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
             from collections import OrderedDict
 
             return OrderedDict
-        return {"dtype": self._dtype, "ndarray": _NotAnArray, "_frombuffer": self._frombuffer}.get(
-            name, self._reconstruct
-        )
+        stand_ins = {
+            "dtype": self._dtype,
+            "ndarray": _NotAnArray,
+            "_frombuffer": self._frombuffer,
+            "_reconstruct": self._reconstruct,
+            "scalar": self._scalar,
+        }
+        return stand_ins[name]
 
     def _load_build(self) -> None:
         state = self.stack.pop()
@@ -535,6 +548,47 @@ def read_arrays_pickle(path: Path, max_size: int = MAX_WEIGHTS_BYTES) -> Any:
         SystemError, RecursionError, OverflowError, struct.error,
     ) as err:  # fmt: skip
         raise CheckpointError(f"{path}: not a plain dict of arrays ({str(err)[:200]})") from None
+
+
+#: state files of an RLlib checkpoint's components (``Checkpointable.STATE_FILE_NAME`` + .pkl)
+RLLIB_STATE_FILES = ("algorithm_state.pkl", "state.pkl", "module_state.pkl")
+
+
+def read_rllib_state(path: str | Path, max_files: int = 256, max_depth: int = 8) -> dict[str, Any]:
+    """The whole state of an RLlib checkpoint directory as ``Algorithm.set_state`` takes it (each
+    component's state file, with a key per sub-component folder), every file read by the
+    numeric-only unpickler: what ``restore_from_path`` gives, without unpickling any code. The
+    ``class_and_ctor_args.pkl`` files (classes and constructor arguments: code) are never read;
+    the algorithm is built from this run's own config instead."""
+    root = Path(path)
+    if not (root / "rllib_checkpoint.json").is_file():
+        raise CheckpointError(f"{root}: not an RLlib checkpoint directory (no rllib_checkpoint.json in it)")
+    budget = {"files": max_files, "bytes": MAX_WEIGHTS_BYTES}
+
+    def component(folder: Path, depth: int) -> dict[str, Any]:
+        if depth > max_depth:
+            raise CheckpointError(f"{folder}: checkpoint folders nest more than {max_depth} deep")
+        state: dict[str, Any] = {}
+        for name in RLLIB_STATE_FILES:
+            file = folder / name
+            if file.is_symlink() or (file.exists() and not file.is_file()):
+                raise CheckpointError(f"{file}: not a regular file")
+            if not file.is_file():
+                continue
+            budget["files"] -= 1
+            budget["bytes"] -= file.stat().st_size
+            if budget["files"] < 0 or budget["bytes"] < 0:
+                raise CheckpointError(f"{root}: more state than {max_files} files / {MAX_WEIGHTS_BYTES} bytes")
+            part = read_arrays_pickle(file)
+            if not isinstance(part, dict):
+                raise CheckpointError(f"{file}: not a dict of state")
+            state.update(part)
+        for sub in sorted(folder.iterdir()):
+            if sub.is_dir() and not sub.is_symlink():
+                state[sub.name] = component(sub, depth + 1)
+        return state
+
+    return component(root, 0)
 
 
 @dataclass(frozen=True)
