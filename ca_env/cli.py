@@ -125,17 +125,16 @@ def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    if args.runtime == "messages":
-        from ca_env.runtime.cli import simulate_messages
-
-        return simulate_messages(args)
-
     from ca_env.core.limits import MAX_BYTES_ENV
 
     saved = os.environ.get(MAX_BYTES_ENV)
     if args.max_bytes is not None:
         os.environ[MAX_BYTES_ENV] = str(args.max_bytes)
     try:
+        if args.runtime == "messages":  # under the same memory bound (--max-bytes) as the core
+            from ca_env.runtime.cli import simulate_messages
+
+            return simulate_messages(args)
         with compile_notice():
             return _simulate(args)
     finally:  # main() may be called again in this process (tests, notebooks)

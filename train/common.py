@@ -22,9 +22,9 @@ import subprocess
 import sys
 import textwrap
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any, Literal, TypeVar
 
 import numpy as np
@@ -385,7 +385,9 @@ def resume_model(algo_cls, cfg: TrainConfig, env, tb_dir: str | None):
                     raise ValueError(f"state {index}.{name} has shape {tuple(slot[name].shape)}")
         model.policy.optimizer.load_state_dict(optimizer)
     except (KeyError, IndexError, TypeError, ValueError, AttributeError) as err:
-        raise CheckpointError(f"{path}: policy.optimizer.pth is not this network's Adam state ({err})") from None
+        raise CheckpointError(
+            f"{path}: policy.optimizer.pth is not this network's Adam state ({err})"
+        ) from None
     for group in model.policy.optimizer.param_groups:  # this run's step size, not the saved one
         group["lr"] = cfg.learning_rate
     steps = data.get("num_timesteps", 0)

@@ -228,7 +228,9 @@ def resume(algo, cfg: Config) -> None:
         algo.set_state(state)
     except (KeyError, ValueError, TypeError, RuntimeError, AttributeError) as err:
         first = (str(err).strip().splitlines() or [type(err).__name__])[0]
-        raise CheckpointError(f"{path}: its state does not fit this run's algorithm ({first[:200]})") from None
+        raise CheckpointError(
+            f"{path}: its state does not fit this run's algorithm ({first[:200]})"
+        ) from None
 
 
 def main(cfg: Config) -> dict[str, Any]:

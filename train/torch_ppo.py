@@ -605,7 +605,9 @@ def resume(trainer: Trainer, cfg: Config) -> None:
     saved = meta["env_kwargs"]
     for key in ("obs_range", "num_states"):
         if saved.get(key, 1) != getattr(cfg, key):
-            raise CheckpointError(f"{path}: trained with {key} {saved.get(key, 1)}, this run has {getattr(cfg, key)}")
+            raise CheckpointError(
+                f"{path}: trained with {key} {saved.get(key, 1)}, this run has {getattr(cfg, key)}"
+            )
 
     def restore(module: Any, state: Any, what: str) -> None:
         if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):

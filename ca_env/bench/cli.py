@@ -226,7 +226,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         except RayUnavailableError as exc:
             raise CliError(str(exc)) from None
         except sqlite3.Error as exc:  # read-only file or folder, full disk: the rows stored stay
-            raise CliError(f"{args.db}: cannot write the results ({exc}); the rows already stored are kept") from None
+            raise CliError(
+                f"{args.db}: cannot write the results ({exc}); the rows already stored are kept"
+            ) from None
         elapsed = time.perf_counter() - start
         where = f"{workers} workers" if args.backend == "process" else f"ray {args.address or 'local'}"
         shared = f", {counts['by_other']} by a concurrent run" if counts.get("by_other") else ""
@@ -263,7 +265,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                 **_report_inputs(),
             )
         except OSError as exc:
-            raise CliError(f"{args.out}: cannot write the leaderboard ({exc}); the results in {args.db} are kept") from None
+            raise CliError(
+                f"{args.out}: cannot write the leaderboard ({exc}); the results in {args.db} are kept"
+            ) from None
         print(f"wrote {len(files)} files under {args.out}/", file=sys.stderr)
     print(format_table(board))
     return 0
@@ -356,9 +360,8 @@ def _warn_stale(rows: list[dict]) -> None:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from ca_env.bench.report import build_board, trusted_policies, write_report
-
     from ca_env.bench.identity import canonical_spec
+    from ca_env.bench.report import build_board, write_report
 
     suite = _suite(args.suite)
     with _open(_read_db(args.db), readonly=True) as store:
@@ -400,7 +403,11 @@ def cmd_claims(args: argparse.Namespace) -> int:
         now = time.time()
         for (owner, status), held in sorted(by_owner.items()):
             ends = held[0]["expires"]
-            lease = f"lease ends in {ends - now:.0f} s" if status not in ("impossible expiry",) else f"expires={ends!r}"
+            lease = (
+                f"lease ends in {ends - now:.0f} s"
+                if status not in ("impossible expiry",)
+                else f"expires={ends!r}"
+            )
             print(f"{owner}: {len(held)} cells, {status} ({lease})")
         if not claims:
             print(f"{args.db}: no claims")
@@ -409,7 +416,9 @@ def cmd_claims(args: argparse.Namespace) -> int:
                 n = store.clear_claims(("impossible expiry", "expired", "dead", "other host"))
             except sqlite3.Error as exc:
                 raise CliError(f"{args.db}: cannot clear the claims ({exc})") from None
-            print(f"cleared {n} claims ({len(claims) - n} held by live runs on this host kept)", file=sys.stderr)
+            print(
+                f"cleared {n} claims ({len(claims) - n} held by live runs on this host kept)", file=sys.stderr
+            )
     except DatabaseError as exc:
         raise CliError(str(exc)) from None
     finally:

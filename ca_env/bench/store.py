@@ -405,7 +405,9 @@ class ResultStore:
                 raise DatabaseError(f"{self.path}: cannot create the results database ({exc})") from None
         _check_existing(self.path)
         if not readonly and not os.access(self.path, os.W_OK):
-            raise DatabaseError(f"{self.path}: read-only file; open it with `ca-env bench show` or make it writable")
+            raise DatabaseError(
+                f"{self.path}: read-only file; open it with `ca-env bench show` or make it writable"
+            )
         if not readonly and not os.access(self.path.resolve().parent, os.W_OK | os.X_OK):
             raise DatabaseError(
                 f"{self.path}: its directory is read-only (SQLite writes a journal beside the file)"
@@ -522,9 +524,14 @@ class ResultStore:
                     "SELECT owner, expires FROM claims WHERE policy = ? AND suite = ? AND task = ? AND seed = ?",
                     key,
                 ).fetchone()
-                if held is not None and held[0] != owner and claim_status(held[0], held[1], now) in (
-                    "live",
-                    "other host",
+                if (
+                    held is not None
+                    and held[0] != owner
+                    and claim_status(held[0], held[1], now)
+                    in (
+                        "live",
+                        "other host",
+                    )
                 ):
                     continue
                 self.con.execute(

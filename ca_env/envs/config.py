@@ -27,6 +27,11 @@ SCHEDULES = ("round", "turns", "spaced")
 REWARDS = ("team", "local")
 
 
+#: largest size of a reward weight: weight x (cells moved per round) x rounds stays far inside
+#: float32 (1e308 would make every reward infinite)
+MAX_REWARD_WEIGHT = 1e6
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Everything that defines an env variant (the kwargs of ``ca_env.make``)."""
@@ -71,6 +76,11 @@ class EnvConfig:
             value = getattr(self, name)
             if not isinstance(value, int | float) or not np.isfinite(value):
                 raise ValueError(f"{name} must be a finite number, got {value!r}")
+            if abs(value) > MAX_REWARD_WEIGHT:  # a reward of weight x steps must stay finite in float32
+                raise ValueError(f"{name} must be at most {MAX_REWARD_WEIGHT:g} in size, got {value!r}")
+        for name in ("terminate_on_split", "check_connectivity"):
+            if not isinstance(getattr(self, name), bool | np.bool_):  # "no" is truthy: refuse it
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         if self.terminate_on_split and not self.check_connectivity:
             raise ValueError("terminate_on_split needs check_connectivity=True")
         return self

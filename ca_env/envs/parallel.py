@@ -9,10 +9,16 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from ca_env.core.geometry import MODULE
+from ca_env.core.limits import check_bytes
 from ca_env.core.observe import categories_from_observation
+from ca_env.core.world import parse_shape
 from ca_env.envs.batched import LatticeBatch
 from ca_env.envs.config import EnvConfig
 from ca_env.envs.rendering import RENDER_MODES, WorldPainter, check_render_mode
+
+#: bytes one agent of the parallel env takes (its name, observation and action spaces, the dict
+#: entries): 8 kB measured on 3x2x2000; a robot is checked against the memory bound with it
+AGENT_BYTES = 8 * 1024
 
 
 class InvalidActionError(ValueError):
@@ -124,8 +130,9 @@ class LatticeAgents:
         self.max_cycles = int(max_cycles)
         self.render_mode = check_render_mode(render_mode)
         self._seeds = SeedStream()
+        n = parse_shape(self.config.shape).modules
+        check_bytes(n * AGENT_BYTES, f"the agents of a {self.config.shape} robot ({n} names and spaces)")
         self.lattice = LatticeBatch(self.config, batch=1, seed=0)
-        n = self.lattice.world.modules
         self.possible_agents = [f"module_{i}" for i in range(n)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}

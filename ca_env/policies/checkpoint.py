@@ -443,10 +443,17 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
     def _spend(self, nbytes: int) -> None:
         self.budget -= nbytes
         if self.budget < 0:
-            raise pickle.UnpicklingError("the arrays hold more bytes than the file and the memory bound allow")
+            raise pickle.UnpicklingError(
+                "the arrays hold more bytes than the file and the memory bound allow"
+            )
 
     def _dtype(self, obj: Any, align: Any = False, copy: Any = True) -> np.dtype:
-        if not isinstance(obj, str) or len(obj) > 8 or not isinstance(align, bool) or not isinstance(copy, bool):
+        if (
+            not isinstance(obj, str)
+            or len(obj) > 8
+            or not isinstance(align, bool)
+            or not isinstance(copy, bool)
+        ):
             raise pickle.UnpicklingError(f"refused dtype({obj!r:.40})")
         try:
             made = np.dtype(obj, align=align, copy=copy)
@@ -455,7 +462,11 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
         return _plain_dtype(made, "dtype")
 
     def _reconstruct(self, cls: Any, shape: Any, code: Any) -> np.ndarray:
-        if cls is not _NotAnArray or not isinstance(code, bytes | str) or math.prod(_shape_of(shape, "shape")) > 0:
+        if (
+            cls is not _NotAnArray
+            or not isinstance(code, bytes | str)
+            or math.prod(_shape_of(shape, "shape")) > 0
+        ):
             raise pickle.UnpicklingError("refused an array rebuilt other than numpy pickles it")
         try:
             from numpy._core.multiarray import _reconstruct
@@ -466,9 +477,11 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
     def _frombuffer(self, buf: Any, dtype: Any, shape: Any, order: Any) -> np.ndarray:
         dtype = _plain_dtype(dtype, "dtype")
         shape = _shape_of(shape, "shape")
-        raw = bytes(buf.raw() if isinstance(buf, pickle.PickleBuffer) else buf) if isinstance(
-            buf, bytes | bytearray | pickle.PickleBuffer
-        ) else None
+        raw = (
+            bytes(buf.raw() if isinstance(buf, pickle.PickleBuffer) else buf)
+            if isinstance(buf, bytes | bytearray | pickle.PickleBuffer)
+            else None
+        )
         if raw is None or len(raw) != math.prod(shape) * dtype.itemsize or order not in ("C", "F"):
             raise pickle.UnpicklingError(f"refused an array of shape {shape} whose data does not fit it")
         self._spend(len(raw))
@@ -578,7 +591,9 @@ def read_rllib_state(path: str | Path, max_files: int = 256, max_depth: int = 8)
             budget["files"] -= 1
             budget["bytes"] -= file.stat().st_size
             if budget["files"] < 0 or budget["bytes"] < 0:
-                raise CheckpointError(f"{root}: more state than {max_files} files / {MAX_WEIGHTS_BYTES} bytes")
+                raise CheckpointError(
+                    f"{root}: more state than {max_files} files / {MAX_WEIGHTS_BYTES} bytes"
+                )
             part = read_arrays_pickle(file)
             if not isinstance(part, dict):
                 raise CheckpointError(f"{file}: not a dict of state")
@@ -752,7 +767,9 @@ def check_torch_archive(blob: bytes, where: str) -> int:
     storage exactly the bytes of its record, every tensor a contiguous, non-overlapping view of
     its storage (no stride 0). Returns the total element count of the tensors."""
     if not zipfile.is_zipfile(io.BytesIO(blob)):
-        raise CheckpointError(f"{where}: not a torch zip archive (the format torch.save has written since 1.6)")
+        raise CheckpointError(
+            f"{where}: not a torch zip archive (the format torch.save has written since 1.6)"
+        )
     try:
         with zipfile.ZipFile(io.BytesIO(blob)) as archive:
             infos = archive.infolist()
@@ -774,7 +791,9 @@ def check_torch_archive(blob: bytes, where: str) -> int:
             except CheckpointError:
                 raise
             except Exception as err:  # noqa: BLE001 - a damaged pickle fails in many ways
-                raise CheckpointError(f"{where}: unreadable torch pickle ({type(err).__name__}: {err})") from None
+                raise CheckpointError(
+                    f"{where}: unreadable torch pickle ({type(err).__name__}: {err})"
+                ) from None
             sizes = {i.filename: i.file_size for i in infos}
     except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError) as err:
         raise CheckpointError(f"{where}: unreadable torch archive ({err})") from None

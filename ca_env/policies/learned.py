@@ -79,7 +79,9 @@ def mlp_layers(
         for part in ("weight", "bias"):
             array = weights.get(f"{prefix}{i}.{part}")
             if array is not None and (
-                not isinstance(array, np.ndarray) or array.dtype.kind not in "biuf" or not array.flags.c_contiguous
+                not isinstance(array, np.ndarray)
+                or array.dtype.kind not in "biuf"
+                or not array.flags.c_contiguous
             ):
                 raise CheckpointError(f"{where}: {prefix}{i}.{part} is not a plain numeric array")
     try:
@@ -99,7 +101,9 @@ def mlp_layers(
     except KeyError as err:
         raise CheckpointError(f"{where}: layer without a bias ({err})") from None
     if not all(np.isfinite(w).all() and np.isfinite(b).all() for w, b in layers):
-        raise CheckpointError(f"{where}: the weights of {prefix.rstrip('.') or 'the actor'} hold NaN or infinite values")
+        raise CheckpointError(
+            f"{where}: the weights of {prefix.rstrip('.') or 'the actor'} hold NaN or infinite values"
+        )
     shapes_ok = all(w.ndim == 2 and b.shape == (w.shape[0],) for w, b in layers)
     if not shapes_ok or any(
         nxt[0].shape[1] != w.shape[0] for (w, _), nxt in zip(layers, layers[1:], strict=False)

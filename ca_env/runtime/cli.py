@@ -7,11 +7,45 @@ import json
 
 from ca_env.runtime.runner import DEFAULT_TIME_UNIT, RunConfig, run_messages
 
+#: bytes the message runtime takes per module at its peak (actors, their locks and inboxes, the
+#: messages of a round in flight), measured at 5 kB a module on 10000x2 with margin: a shape is
+#: checked against the memory bound with it before any actor exists
+RUNTIME_MODULE_BYTES = 16 * 1024
+
+
+def validate_runtime_args(args: argparse.Namespace) -> None:
+    """One clear ValueError for a flag the message runtime cannot run with, before it starts:
+    a loss outside [0, 1] (or not a number), a crash count that leaves no module alive, a
+    shape over the memory bound, a time unit that is not a positive number."""
+    import math
+
+    from ca_env.core.limits import check_bytes
+    from ca_env.core.world import parse_shape
+
+    loss = getattr(args, "loss", 0.0)
+    if not (isinstance(loss, int | float) and math.isfinite(loss) and 0.0 <= loss <= 1.0):
+        raise ValueError(f"--loss is a probability in [0, 1], got {loss!r}")
+    modules = parse_shape(args.shape).modules
+    crash = getattr(args, "crash", 0)
+    if not 0 <= crash < modules:
+        raise ValueError(
+            f"--crash must be in [0, {modules - 1}] for a {args.shape} robot ({modules} modules: at least one "
+            f"must stay alive), got {crash}"
+        )
+    time_unit = getattr(args, "time_unit", DEFAULT_TIME_UNIT)
+    if not (isinstance(time_unit, int | float) and math.isfinite(time_unit) and time_unit > 0):
+        raise ValueError(f"--time-unit must be a positive number of seconds, got {time_unit!r}")
+    cells = modules * (4 if getattr(args, "meta", False) else 1)
+    check_bytes(
+        cells * RUNTIME_MODULE_BYTES, f"the message runtime of a {args.shape} robot ({cells} module actors)"
+    )
+
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     """The RunConfig of the ``simulate`` flags (the runtime's own flags have defaults)."""
     if args.scheduler not in ("round-robin", "async"):
         raise ValueError("--runtime messages runs asynchronously; --scheduler sync is not supported")
+    validate_runtime_args(args)
     return RunConfig(
         rules=args.rules,
         shape=args.shape,

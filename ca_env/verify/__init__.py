@@ -80,7 +80,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--max-states",
         type=_max_states,
         default=None,
-        help=f"stop after this many states (default: from the free memory, at most {DEFAULT_MAX_STATES:,}); "
+        help=f"stop after this many states (default: the memory bound CA_ENV_MAX_BYTES over 200 bytes a state, "
+        f"at most {DEFAULT_MAX_STATES:,}); "
         "then every undecided verdict is 'unknown (bound reached)'",
     )
     p.add_argument(

@@ -15,7 +15,6 @@ piece, some rule applies, cycle displacement) is a function of the image.
 
 from __future__ import annotations
 
-import os
 import time
 from array import array
 from collections import deque
@@ -25,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ca_env.core.geometry import DIRECTIONS, EMPTY, MODULE, OBSTACLE
-from ca_env.core.limits import MAX_BYTES_ENV, max_bytes
+from ca_env.core.limits import max_bytes
 from ca_env.core.terrain import Terrain
 from ca_env.core.world import Shape
 from ca_env.rulelang import RuleSet
@@ -46,34 +45,19 @@ MAX_FRAME_CELLS = 2**15 - 1
 #: ~10 edges a state; the figure leaves a margin), from which the bound is derived.
 DEFAULT_MAX_STATES = 50_000_000
 _BYTES_PER_STATE_BUDGET = 200
-#: Share of the available memory the default bound may plan to use.
-_MEMORY_SHARE = 0.8
 
 
 def default_max_states() -> int:
     """The state bound used when none is given: the memory bound over the peak bytes a state
     costs, at least 1M and at most 50M.
 
-    The memory bound is ``CA_ENV_MAX_BYTES`` when set (see ``core/limits.py``), else 80 % of
-    the available memory (``MemAvailable``). Why: an unbounded search on a too-large robot would
-    end in a MemoryError (or the OOM killer) after minutes; a bound ends it with the verdict
-    "unknown (bound reached)" instead.
+    The memory bound is the package's one (``CA_ENV_MAX_BYTES``, else its documented default of
+    2 GiB: see ``core/limits.py``), not a share of the free memory, which would let a busy or a
+    large machine size the search beyond what the bound promises. Why a bound at all: an
+    unbounded search on a too-large robot would end in a MemoryError (or the OOM killer) after
+    minutes; a bound ends it with the verdict "unknown (bound reached)" instead.
     """
-    if os.environ.get(MAX_BYTES_ENV, "").strip():
-        budget = max_bytes()
-    else:
-        avail = None
-        try:
-            with open("/proc/meminfo", encoding="ascii") as fh:
-                for line in fh:
-                    if line.startswith("MemAvailable:"):
-                        avail = int(line.split()[1]) * 1024
-                        break
-        except OSError:
-            pass
-        if avail is None:
-            return DEFAULT_MAX_STATES
-        budget = int(avail * _MEMORY_SHARE)
+    budget = max_bytes()
     return int(max(1_000_000, min(DEFAULT_MAX_STATES, budget // _BYTES_PER_STATE_BUDGET)))
 
 

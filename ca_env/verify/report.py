@@ -121,7 +121,7 @@ def verify(
 ) -> VerifyResult:
     """Explore every schedule and judge safety, deadlock freedom and progress separately.
 
-    ``max_states=None`` means :func:`default_max_states` (a bound from the free memory), so a
+    ``max_states=None`` means :func:`default_max_states` (a bound from ``CA_ENV_MAX_BYTES``), so a
     too-large robot ends with ``unknown (bound reached)`` rather than a MemoryError.
     ``reference`` runs the slow Python search instead of the compiled one (same results).
     """
