@@ -144,9 +144,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             os.environ[MAX_BYTES_ENV] = saved
 
 
+#: largest width or height of a GIF frame in pixels (the format stores them in 16 bits)
+GIF_MAX_PX = 65535
+#: pixels per cell the GIF tries first, then smaller ones until the frames fit the memory bound
+GIF_CELL_PX = (8, 4, 2, 1)
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from ca_env.core.limits import check_bytes
-    from ca_env.core.render import frame_ranges, render_rgb, save_gif
+    from ca_env.core.render import frame_ranges, render_rgb
     from ca_env.core.simulator import Simulator
     from ca_env.rulelang import load_rules
 
@@ -160,13 +166,22 @@ def _simulate(args: argparse.Namespace) -> int:
     world = sim.world
     interrupted = False
     snaps: list[tuple] = []
+    if args.gif:  # the budget of the frames, before the run: at least the start window must fit
+        every = max(1, -(-args.rounds // max(1, args.gif_frames)))
+        n_snaps = -(-args.rounds // every) + 1
+        check_bytes(n_snaps * world.modules * 25, f"{n_snaps} GIF snapshots")
+        start = (world.pos[0].copy(), world.state[0].copy())
+        xr, yr = frame_ranges([start[0]], world.terrain)
+        smallest = render_rgb(*start, world.terrain, cell_px=1, x_range=xr, y_range=yr)
+        check_bytes(
+            2 * n_snaps * smallest.nbytes,
+            f"a GIF of {n_snaps} frames of at least {smallest.shape[1]}x{smallest.shape[0]} px "
+            "(fewer with --gif-frames)",
+        )
+        snaps.append(start)
     with _progress_bar(args.rounds) as progress:
         try:
             if args.gif:
-                every = max(1, -(-args.rounds // max(1, args.gif_frames)))
-                n_snaps = -(-args.rounds // every) + 1
-                check_bytes(n_snaps * world.modules * 25, f"{n_snaps} GIF snapshots")
-                snaps.append((world.pos[0].copy(), world.state[0].copy()))
                 while sim.rounds < args.rounds:
                     done = sim.rounds
                     sim.run(min(every, args.rounds - done), functools.partial(_shifted, progress, done))
@@ -175,22 +190,58 @@ def _simulate(args: argparse.Namespace) -> int:
                 sim.run(args.rounds, progress)
         except KeyboardInterrupt:
             interrupted = True
-            if args.gif:
+            if args.gif and (not snaps or sim.rounds > 0):
                 snaps.append((world.pos[0].copy(), world.state[0].copy()))
+    _print_summary(sim, args, interrupted)  # first: a GIF that cannot be written loses no result
+    status = EXIT_INTERRUPTED if interrupted else 0
     if args.gif:
-        xr, yr = frame_ranges([p for p, _ in snaps], world.terrain)
-        first = render_rgb(snaps[0][0], snaps[0][1], world.terrain, x_range=xr, y_range=yr)
-        check_bytes(
-            2 * len(snaps) * first.nbytes,
-            f"a GIF of {len(snaps)} frames of {first.shape[1]}x{first.shape[0]} px",
-        )
-        frames = [first] + [render_rgb(p, s, world.terrain, x_range=xr, y_range=yr) for p, s in snaps[1:]]
-        save_gif(frames, args.gif)
-    _print_summary(sim, args, interrupted)
+        try:
+            note = _write_gif(snaps, world.terrain, args.gif)
+        except KeyboardInterrupt:
+            print(f"ca-env: interrupted while writing {args.gif}; no GIF written", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except (CliError, OSError) as exc:
+            print(f"ca-env: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        if note:
+            print(f"ca-env: {note}", file=sys.stderr)
     if interrupted:
         print(f"ca-env: interrupted after {sim.rounds} of {args.rounds} rounds", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    return 0
+    return status
+
+
+def _write_gif(snaps: list[tuple], terrain, path: str) -> str:
+    """Write ``snaps`` as a GIF that fits the memory bound and the format: the largest cell size
+    of :data:`GIF_CELL_PX` that fits, else 1 px cells and every k-th frame (the last kept).
+    Returns a note on what was scaled down, or ''. A window too wide for any GIF is a CliError."""
+    from ca_env.core.limits import max_bytes
+    from ca_env.core.render import frame_ranges, render_rgb, save_gif
+
+    xr, yr = frame_ranges([p for p, _ in snaps], terrain)
+    one = render_rgb(snaps[0][0], snaps[0][1], terrain, cell_px=1, x_range=xr, y_range=yr)
+    height, width = one.shape[:2]
+    if max(width, height) > GIF_MAX_PX:
+        raise CliError(
+            f"the GIF window is {width}x{height} cells, larger than a GIF frame may be ({GIF_MAX_PX} px); "
+            "no GIF written (fewer --rounds)"
+        )
+    budget = max_bytes()
+    fits = [
+        c
+        for c in GIF_CELL_PX
+        if c * max(width, height) <= GIF_MAX_PX and 2 * len(snaps) * c * c * one.nbytes <= budget
+    ]
+    cell_px, keep, note = (fits[0] if fits else 1), snaps, ""
+    if not fits:  # even 1 px cells are too many bytes: keep every k-th frame
+        most = max(2, budget // (2 * one.nbytes))
+        step = -(-len(snaps) // most)
+        keep = snaps[::step] if (len(snaps) - 1) % step == 0 else [*snaps[::step], snaps[-1]]
+        note = f"{path}: {len(keep)} of {len(snaps)} frames kept to fit the memory bound"
+    elif cell_px != GIF_CELL_PX[0]:
+        note = f"{path}: {cell_px} px cells to fit the memory bound and the GIF format"
+    frames = [render_rgb(p, s, terrain, cell_px=cell_px, x_range=xr, y_range=yr) for p, s in keep]
+    save_gif(frames, path)
+    return note
 
 
 def _shifted(progress: Callable[[int], None], offset: int, done: int) -> None:

@@ -106,6 +106,35 @@ def _split(text: str) -> tuple[str, ...]:
     return tuple(t for t in (s.strip() for s in text.split(",")) if t)
 
 
+#: the edit kinds ``--edits`` may weigh (:func:`ca_env.search.engine.mutate` draws one by weight)
+EDIT_KINDS = ("flip", "move", "drop", "add", "clone")
+
+
+def parse_edits(text: str) -> dict[str, float]:
+    """``--edits flip=6,move=1`` -> weights: each a known kind, a finite number >= 0, at least one
+    of them positive (a NaN or all-zero weight would make every draw fail deep in the search)."""
+    import math
+
+    weights: dict[str, float] = {}
+    for item in _split(text):
+        kind, eq, value = item.partition("=")
+        kind = kind.strip()
+        if kind not in EDIT_KINDS or not eq:
+            raise ValueError(
+                f"--edits: {item!r} must read KIND=WEIGHT with KIND one of {', '.join(EDIT_KINDS)}"
+            )
+        try:
+            weight = float(value)
+        except ValueError:
+            raise ValueError(f"--edits: weight of {kind} must be a number, got {value!r}") from None
+        if not math.isfinite(weight) or weight < 0:
+            raise ValueError(f"--edits: weight of {kind} must be a finite number >= 0, got {value!r}")
+        weights[kind] = weight
+    if not any(w > 0 for w in weights.values()):
+        raise ValueError(f"--edits: at least one edit kind needs a positive weight, got {text!r}")
+    return weights
+
+
 def cmd_search(args: argparse.Namespace) -> int:
     base = load_genome(args.rules)
     defaults = {"rounds": args.rounds, "seeds": args.seeds}
@@ -121,7 +150,7 @@ def cmd_search(args: argparse.Namespace) -> int:
         max_rules=args.max_rules,
         pool=pool,
         frozen=_split(args.freeze),
-        weights={k: float(v) for k, _, v in (e.partition("=") for e in _split(args.edits))},
+        weights=parse_edits(args.edits),
     )
 
     def show(entry: dict) -> None:
@@ -148,6 +177,7 @@ def cmd_search(args: argparse.Namespace) -> int:
     print(
         json.dumps(
             {
+                **({"interrupted": True} if result.interrupted else {}),
                 "best_cost": round(ev.cost, 4),
                 "clean": ev.clean,
                 "verified": ev.verified,
@@ -158,4 +188,11 @@ def cmd_search(args: argparse.Namespace) -> int:
             }
         )
     )
+    if result.interrupted:
+        print(
+            f"ca-env: interrupted after {len(result.log) - 1} of {args.budget} candidates; "
+            f"wrote the best so far{' to ' + args.out if args.out else ''}{' and the log to ' + args.log if args.log else ''}",
+            file=sys.stderr,
+        )
+        return 130
     return 0 if ev.clean and not any(v["violated"] for v in ev.verify) else 1

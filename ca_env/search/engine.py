@@ -381,9 +381,11 @@ class SearchResult:
     log: list[dict]
     courses: list[Course]
     cases: list[VerifyCase]
+    interrupted: bool = False  # stopped by Ctrl-C before its budget: the best up to then
 
     def as_dict(self) -> dict:
         return {
+            "interrupted": self.interrupted,
             "best_cost": self.evaluation.cost,
             "best_verified": self.evaluation.verified,
             "best_screen": self.evaluation.screen,
@@ -427,45 +429,49 @@ def search(
     began = time.perf_counter()
     log.append(_entry(0, "base", best, best_ev, True))
     _feedback(best_ev, courses, cases, focus, feedback_seeds, pool)
-    for step in range(1, budget + 1):
-        if seconds is not None and time.perf_counter() - began > seconds:
-            break
-        now = replace(space, pool=tuple(pool))
-        child = mutate(best, now, rng, focus)
-        if rng.random() < 0.3:
-            child = mutate(child, now, rng, focus)
-        key = hashlib.sha1(child.text().encode()).hexdigest()
-        if key in seen:
-            continue
-        seen.add(key)
-        rules = child.compile()
-        if rules is None:
-            log.append({"step": step, "outcome": "rejected by the loader"})
-            continue
-        ev = screen(rules, courses, weights)
-        if cases:
-            # verify when the screen is clean or better than the best's; otherwise assume the
-            # best's verification failures (only a verification can lower that part)
-            if ev.clean or ev.cost < best_screen:
-                ev.verify = verify_cases(rules, cases, max_states)
-                ev.cost += weights.violated * sum(bool(v["violated"]) for v in ev.verify)
-            else:
-                ev.cost += weights.violated * _violations(best_ev)
-        screen_cost = ev.cost - weights.violated * _violations(ev)
-        accepted = ev.cost <= best_ev.cost
-        log.append(_entry(step, "accepted" if accepted else "worse", child, ev, accepted))
-        if progress is not None:
-            progress(log[-1])
-        if _feedback(ev, courses, cases, focus, feedback_seeds, pool):
-            # the courses changed: the best so far is scored again on them
-            re = evaluate(best, courses, cases, weights, max_states, always_verify=True)
-            assert re is not None
-            best_ev = re
-            best_screen = re.cost - weights.violated * _violations(re)
+    interrupted = False
+    try:
+        for step in range(1, budget + 1):
+            if seconds is not None and time.perf_counter() - began > seconds:
+                break
+            now = replace(space, pool=tuple(pool))
+            child = mutate(best, now, rng, focus)
+            if rng.random() < 0.3:
+                child = mutate(child, now, rng, focus)
+            key = hashlib.sha1(child.text().encode()).hexdigest()
+            if key in seen:
+                continue
+            seen.add(key)
+            rules = child.compile()
+            if rules is None:
+                log.append({"step": step, "outcome": "rejected by the loader"})
+                continue
+            ev = screen(rules, courses, weights)
+            if cases:
+                # verify when the screen is clean or better than the best's; otherwise assume the
+                # best's verification failures (only a verification can lower that part)
+                if ev.clean or ev.cost < best_screen:
+                    ev.verify = verify_cases(rules, cases, max_states)
+                    ev.cost += weights.violated * sum(bool(v["violated"]) for v in ev.verify)
+                else:
+                    ev.cost += weights.violated * _violations(best_ev)
+            screen_cost = ev.cost - weights.violated * _violations(ev)
             accepted = ev.cost <= best_ev.cost
-        if accepted:
-            best, best_ev, best_screen = child, ev, screen_cost
-    return SearchResult(best, best_ev, log, courses, cases)
+            log.append(_entry(step, "accepted" if accepted else "worse", child, ev, accepted))
+            if progress is not None:
+                progress(log[-1])
+            if _feedback(ev, courses, cases, focus, feedback_seeds, pool):
+                # the courses changed: the best so far is scored again on them
+                re = evaluate(best, courses, cases, weights, max_states, always_verify=True)
+                assert re is not None
+                best_ev = re
+                best_screen = re.cost - weights.violated * _violations(re)
+                accepted = ev.cost <= best_ev.cost
+            if accepted:
+                best, best_ev, best_screen = child, ev, screen_cost
+    except KeyboardInterrupt:  # Ctrl-C: the best so far is the result (the CLI writes it out)
+        interrupted = True
+    return SearchResult(best, best_ev, log, courses, cases, interrupted)
 
 
 def _violations(ev: Evaluation) -> int:
