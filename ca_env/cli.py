@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import json
 import os
 import sys
 import threading
@@ -266,6 +265,7 @@ def _progress_bar(rounds: int) -> Iterator[Callable[[int], None]]:
 
 
 def _print_summary(sim, args: argparse.Namespace, interrupted: bool) -> None:
+    from ca_env.core import strict_json
     from ca_env.core.render import render_ascii
 
     world = sim.world
@@ -282,7 +282,7 @@ def _print_summary(sim, args: argparse.Namespace, interrupted: bool) -> None:
         }
         if interrupted:
             out["interrupted"] = True
-        print(json.dumps(out))
+        print(strict_json.dumps(out))
     else:
         split = summary.disconnected_round
         dead = summary.deadlock_round

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import signal
@@ -289,6 +288,7 @@ def _end_on_sigterm():
 def cmd_show(args: argparse.Namespace) -> int:
     from ca_env.bench.report import build_board, format_table
     from ca_env.bench.store import DatabaseError
+    from ca_env.core import strict_json
 
     suite = _suite(args.suite)
     with _open(_read_db(args.db), readonly=True) as store:
@@ -300,7 +300,7 @@ def cmd_show(args: argparse.Namespace) -> int:
         board = build_board(suite, rows)
     _warn_stale(rows)
     if args.json:
-        print(json.dumps(board.as_json(), sort_keys=True))
+        print(strict_json.dumps(board.as_json(), sort_keys=True))
     else:
         print(format_table(board))
     return 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 import html
 import json
 import math
+import re
 from collections import defaultdict
 from collections.abc import Collection
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ import numpy as np
 from ca_env.bench import scoring
 from ca_env.bench.identity import PolicyIdentity, identity_or_fallback
 from ca_env.bench.suite import Suite, Task
+from ca_env.core import strict_json
 
 PLOT_IQM = "iqm.png"
 PLOT_VELOCITY = "velocity_vs_size.png"
@@ -45,6 +47,20 @@ AGREEMENT_COLUMNS = (
     "moves",
 )
 _RUNNER_PREFERENCE = {"rules": 0, "python": 1, "checkpoint": 2, "missing": 3}
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f\u0085\u2028\u2029]")
+
+
+def shown_name(text: str) -> str:
+    """A name as every generated file shows it: control characters (a newline in a file name)
+    written as escapes, so a name can never start a new row, line or element."""
+    return _CONTROL.sub(lambda m: m[0].encode("unicode_escape").decode("ascii"), str(text))
+
+
+def _md(text: str) -> str:
+    """A name in a Markdown table cell: :func:`shown_name`, and ``|`` escaped (not a new cell)."""
+    return shown_name(text).replace("|", "\\|")
 
 
 def cell_success(task: Task, row: dict[str, Any]) -> bool:
@@ -200,7 +216,7 @@ def build_board(suite: Suite, rows: list[dict[str, Any]]) -> Board:
     results: list[PolicyResult] = []
     for key, specs in groups.items():
         ident = next(iter(specs.values()))
-        label = ident.name if len(names[ident.name]) == 1 else key
+        label = shown_name(ident.name if len(names[ident.name]) == 1 else key)
         cells, compared, differ = _merge_runners(specs, rows_by_spec)
         p = PolicyResult(
             policy=label,
@@ -404,7 +420,7 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
     ]
     for i, p in enumerate(board.policies):
         lines.append(
-            f"| {_rank(i, p)} | {p.policy} | {_fmt(p.score)} | {_ci(p.ci95)} | {_fmt(p.mean)} | "
+            f"| {_rank(i, p)} | {_md(p.policy)} | {_fmt(p.score)} | {_ci(p.ci95)} | {_fmt(p.mean)} | "
             f"{_coverage(board, p)} | {_p_next(p)} | {_runners(p)} |"
         )
     lines += [
@@ -419,7 +435,7 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
     lines += [
         "## Mean score per task (95% CI)",
         "",
-        "| task | " + " | ".join(p.policy for p in board.policies) + " |",
+        "| task | " + " | ".join(_md(p.policy) for p in board.policies) + " |",
         "|---|" + "---:|" * len(board.policies),
     ]
     for t in suite.tasks:
@@ -450,7 +466,7 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
         lines.append(
             f"| {t.name} | `{t.env_id}` | {t.shape} | `{t.terrain_spec}` | {t.rounds} | "
             f"{seeds} | {t.pass_x if t.pass_x is not None else '-'} | "
-            f"{', '.join(top.get(t.name, [])) or '-'}{gif} |"
+            f"{', '.join(_md(n) for n in top.get(t.name, [])) or '-'}{gif} |"
         )
     lines += [
         "",
@@ -473,7 +489,7 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
             if tr.passed_share is not None:
                 passed = f"{tr.passed_share:.0%}" + (f" (r{tr.pass_round:.0f})" if tr.pass_round else "")
             lines.append(
-                f"| {t.name} | {p.policy} | {_fmt(tr.mean)} | {_ci(tr.ci95)} | {tr.velocity:.4f} | {passed} | "
+                f"| {t.name} | {_md(p.policy)} | {_fmt(tr.mean)} | {_ci(tr.ci95)} | {tr.velocity:.4f} | {passed} | "
                 f"{tr.success_share:.0%} | {tr.connected_share:.3f} | {tr.splits:.1f} | {tr.largest_final:.2f} | "
                 f"{tr.deadlocks}/{tr.seeds} |"
             )
@@ -486,9 +502,10 @@ def write_markdown(board: Board, path: Path, gifs: dict[str, str], command: str)
         f"- evaluated: {board.dates[0]} .. {board.dates[1]}" if board.dates else "- evaluated: -",
         "- policies (name@content hash: runner = spec): "
         + "; ".join(
-            f"{p.key}: " + ", ".join(f"{r} = `{s}`" for r, s in p.runners.items()) for p in board.policies
+            f"{_md(p.key)}: " + ", ".join(f"{r} = `{_md(s)}`" for r, s in p.runners.items())
+            for p in board.policies
         ),
-        "- evaluators: " + ", ".join(f"{p.policy}: {'/'.join(p.evaluators)}" for p in board.policies),
+        "- evaluators: " + ", ".join(f"{_md(p.policy)}: {'/'.join(p.evaluators)}" for p in board.policies),
         "",
     ]
     path.write_text("\n".join(lines), encoding="utf-8")
@@ -1017,7 +1034,7 @@ def write_report(
     write_markdown(board, out / "LEADERBOARD.md", gif_paths, command)
     write_html(board, out / "index.html", gif_paths)
     (out / "leaderboard.json").write_text(
-        json.dumps(board.as_json(), indent=1, sort_keys=True) + "\n", encoding="utf-8"
+        strict_json.dumps(board.as_json(), indent=1, sort_keys=True) + "\n", encoding="utf-8"
     )
     files += [out / "LEADERBOARD.md", out / "index.html", out / "leaderboard.json"]
     return files
@@ -1062,7 +1079,7 @@ def doc_block(board: dict[str, Any], name: str) -> str:
             rank = str(r["rank"]) if r["complete"] else f"({r['rank']})"
             runs = f"{r['runs']} ({len(r['tasks'])}/{total} tasks)" if not r["complete"] else str(r["runs"])
             lines.append(
-                f"| {rank} | {r['policy']} | {r['score']:.1f} | [{r['ci95'][0]:.1f}, {r['ci95'][1]:.1f}] | {runs} |"
+                f"| {rank} | {_md(r['policy'])} | {r['score']:.1f} | [{r['ci95'][0]:.1f}, {r['ci95'][1]:.1f}] | {runs} |"
             )
         return "\n".join(lines)
     if name == "learned":
@@ -1086,7 +1103,7 @@ def doc_block(board: dict[str, Any], name: str) -> str:
                 ratio = f" ({tr['velocity'] / ref['velocity']:.2f} x)" if ref and ref["velocity"] > 0 else ""
                 split = sum(1 for s in tr["per_seed"] if s["splits"] > 0)
                 lines.append(
-                    f"| {r['policy']} | {t} | {tr['seeds']} | {tr['velocity']:.4f}{ratio} | "
+                    f"| {_md(r['policy'])} | {t} | {tr['seeds']} | {tr['velocity']:.4f}{ratio} | "
                     f"{min(vel):.4f} .. {max(vel):.4f} | {tr['mean']:.1f} [{tr['ci95'][0]:.1f}, {tr['ci95'][1]:.1f}] | "
                     f"{split}/{tr['seeds']} |"
                 )

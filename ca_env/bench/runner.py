@@ -387,8 +387,13 @@ def run_suite(
                             del pending[fut]
                             finish_unit(fut.result())
                 except BaseException:
+                    # Ctrl-C or SIGTERM to this process alone: end the workers now rather than
+                    # wait for their cells (minutes, for nobody); their claims are released below
                     for fut in pending:
                         fut.cancel()
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for worker in list((getattr(pool, "_processes", None) or {}).values()):
+                        worker.kill()
                     raise
     finally:
         if stop_leases is not None:

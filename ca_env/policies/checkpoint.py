@@ -412,7 +412,7 @@ def _shape_of(shape: Any, what: str) -> tuple[int, ...]:
     return shape
 
 
-class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
+class _ArraysOnly(pickle._Unpickler):
     """Unpickles a (nested) dict of numeric numpy arrays and nothing else. Every global is
     replaced by a checked stand-in before anything calls it (any other global, the way a pickle
     runs code, is refused before it is looked up), and BUILD is admitted only on a dtype or an
@@ -437,8 +437,9 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
     def __init__(self, fh: Any, budget: int) -> None:
         super().__init__(fh)
         self.budget = budget
-        self.dispatch = dict(self.dispatch)
-        self.dispatch[pickle.BUILD[0]] = _ArraysOnly._load_build
+        dispatch: dict[int, Any] = dict(self.dispatch)
+        dispatch[pickle.BUILD[0]] = _ArraysOnly._load_build
+        self.dispatch = dispatch  # type: ignore[misc]
 
     def _spend(self, nbytes: int) -> None:
         self.budget -= nbytes
@@ -472,7 +473,8 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
             from numpy._core.multiarray import _reconstruct
         except ImportError:  # numpy < 2
             from numpy.core.multiarray import _reconstruct  # type: ignore[no-redef]
-        return _reconstruct(np.ndarray, shape, code)
+        made: np.ndarray = _reconstruct(np.ndarray, shape, code)  # type: ignore[assignment]
+        return made
 
     def _frombuffer(self, buf: Any, dtype: Any, shape: Any, order: Any) -> np.ndarray:
         dtype = _plain_dtype(dtype, "dtype")
@@ -510,13 +512,14 @@ class _ArraysOnly(pickle._Unpickler):  # type: ignore[name-defined,misc]
         return stand_ins[name]
 
     def _load_build(self) -> None:
-        state = self.stack.pop()
-        inst = self.stack[-1]
+        stack: list[Any] = self.stack  # type: ignore[attr-defined]
+        state = stack.pop()
+        inst = stack[-1]
         if isinstance(inst, np.dtype):
             if not (isinstance(state, tuple) and len(state) in (8, 9) and state[2:5] == (None, None, None)):
                 raise pickle.UnpicklingError("refused the state of a dtype that is not a plain number type")
             try:
-                inst.__setstate__(state)
+                inst.__setstate__(state)  # type: ignore[attr-defined]
             except (ValueError, TypeError, SystemError) as err:
                 raise pickle.UnpicklingError(f"refused the state of a dtype ({err})") from None
             _plain_dtype(inst, "dtype")

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 
+from ca_env.core import strict_json
 from ca_env.runtime.runner import DEFAULT_TIME_UNIT, RunConfig, run_messages
 
 #: bytes the message runtime takes per module at its peak (actors, their locks and inboxes, the
@@ -84,7 +84,7 @@ def simulate_messages(args: argparse.Namespace) -> int:
         out = run_messages(cfg)
     out["backend"] = backend
     if args.json:
-        print(json.dumps(out))
+        print(strict_json.dumps(out))
     else:
         print(
             f"{out['rules']} on {out['shape']} (messages runtime, seed {out['seed']}): "

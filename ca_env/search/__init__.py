@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 import importlib.resources
-import json
 import sys
 from pathlib import Path
 
+from ca_env.core import strict_json
 from ca_env.rulelang import BUILTIN_RULE_SETS, load_rules
 from ca_env.search.engine import (
     ALL_MOVES,
@@ -155,7 +155,7 @@ def cmd_search(args: argparse.Namespace) -> int:
 
     def show(entry: dict) -> None:
         if not args.quiet:
-            print(json.dumps(entry), file=sys.stderr)
+            print(strict_json.dumps(entry), file=sys.stderr)
 
     result = search(
         base,
@@ -172,10 +172,10 @@ def cmd_search(args: argparse.Namespace) -> int:
     if args.out:
         Path(args.out).write_text(best.text())
     if args.log:
-        Path(args.log).write_text(json.dumps(result.as_dict(), indent=1) + "\n")
+        Path(args.log).write_text(strict_json.dumps(result.as_dict(), indent=1) + "\n")
     ev = result.evaluation
     print(
-        json.dumps(
+        strict_json.dumps(
             {
                 **({"interrupted": True} if result.interrupted else {}),
                 "best_cost": round(ev.cost, 4),
