@@ -646,6 +646,10 @@ def resume(trainer: Trainer, cfg: Config) -> None:
 def main(cfg: Config) -> dict:
     import torch
 
+    if cfg.resume and not Path(cfg.resume).is_file():  # before any log folder or env exists
+        from ca_env.policies.checkpoint import CheckpointError
+
+        raise CheckpointError(f"--resume {cfg.resume}: no such checkpoint file")
     torch.set_num_threads(max(1, cfg.torch_threads))
     name = common.run_name(cfg)
     run_dir = Path(cfg.runs_dir) / name
