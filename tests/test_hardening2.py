@@ -89,7 +89,12 @@ def _actor(width: int = 8, bad: str = "") -> dict:
     w2 = torch.randn(9, width)
     if bad == "nan":
         w2[0, 0] = float("nan")
-    return {"0.weight": torch.randn(width, 27), "0.bias": torch.zeros(width), "2.weight": w2, "2.bias": torch.zeros(9)}
+    return {
+        "0.weight": torch.randn(width, 27),
+        "0.bias": torch.zeros(width),
+        "2.weight": w2,
+        "2.bias": torch.zeros(9),
+    }
 
 
 def _pt(path: Path, actor: dict, meta: str | None = None) -> Path:
@@ -590,14 +595,27 @@ def test_impossible_and_foreign_claims_are_reported_and_cleared(tmp_path: Path, 
         assert store.claims() == []
 
 
-def _as_nobody() -> None:
-    os.setgid(65534)
-    os.setuid(65534)
+def _without_dac_override() -> None:
+    """Root as an ordinary user for file permissions: CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH
+    dropped from the bounding set, so the program exec'd next never holds them."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    for cap in (1, 2):  # CAP_DAC_OVERRIDE, CAP_DAC_READ_SEARCH
+        if libc.prctl(24, cap, 0, 0, 0) != 0:  # PR_CAPBSET_DROP
+            raise OSError(ctypes.get_errno(), "PR_CAPBSET_DROP")
     _limited()
+
+
+def _can_drop_dac_override() -> bool:
+    r = subprocess.run(["true"], preexec_fn=_without_dac_override, capture_output=True)
+    return r.returncode == 0
 
 
 @pytest.mark.parametrize("where", ["file", "folder"])
 def test_a_read_only_database_or_folder_is_one_line(tmp_path: Path, where: str) -> None:
+    if os.geteuid() == 0 and not _can_drop_dac_override():
+        pytest.skip("root without CAP_SETPCAP: permissions cannot be made to apply")
     import tempfile
 
     root = Path(tempfile.mkdtemp(prefix="ca-env-ro-", dir="/tmp"))
@@ -614,7 +632,7 @@ def test_a_read_only_database_or_folder_is_one_line(tmp_path: Path, where: str) 
         argv = [sys.executable, "-m", "ca_env.cli", "bench", "run", "--suite", "v0", "--policy", "five",
                 "--tasks", "flat-3x2", "--db", str(db), "--no-report", "--no-progress", "--workers", "1"]  # fmt: skip
         r = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=HANG_GUARD_S,
-                           preexec_fn=_as_nobody if os.geteuid() == 0 else _limited)  # fmt: skip
+                           preexec_fn=_without_dac_override if os.geteuid() == 0 else _limited)  # fmt: skip
         assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr[-2000:]
         assert r.stderr.startswith("ca-env: error: ") and "read-only" in r.stderr
         assert db.read_bytes() == before
@@ -663,6 +681,8 @@ def never_ends(suite, cell):
         time.sleep(1)
 
 if __name__ == "__main__":
+    import signal
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # a background job inherits SIG_IGN
     _end_on_sigterm()
     with ResultStore(sys.argv[1]) as store:
         try:
@@ -764,13 +784,15 @@ def test_search_writes_what_it_has_on_ctrl_c(tmp_path: Path, monkeypatch: pytest
 def test_simulate_gif_budget_is_checked_before_the_run(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys
 ) -> None:  # noqa: ANN001
+    from ca_env.core import render
     from ca_env.core.simulator import Simulator
 
     def never(*a: object, **k: object) -> None:
         raise AssertionError("ran before checking the GIF's budget")
 
     monkeypatch.setattr(Simulator, "run", never)
-    monkeypatch.setenv("CA_ENV_MAX_BYTES", "16K")  # the snapshots fit (4 kB), three frames do not
+    # a window of 1000x1000 cells: 3 MB a frame even at 1 px a cell, 151 of them
+    monkeypatch.setattr(render, "render_rgb", lambda *a, **k: np.zeros((1000, 1000, 3), np.uint8))
     argv = [
         "simulate",
         "--rules",
@@ -778,13 +800,14 @@ def test_simulate_gif_budget_is_checked_before_the_run(
         "--gif",
         str(tmp_path / "x.gif"),
         "--rounds",
-        "100",
-        "--gif-frames",
-        "2",
+        "1000",
+        "--max-bytes",
+        "64M",
     ]
     assert main(argv) == 2
     err = capsys.readouterr().err
-    assert "GIF" in err and "over the memory bound" in err and err.count("\n") == 1, err
+    assert "GIF of 144 frames" in err and "over the memory bound" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "x.gif").exists()
 
 
 def test_simulate_ctrl_c_writes_a_partial_gif_and_the_summary(
@@ -837,7 +860,7 @@ def test_names_are_escaped_and_json_is_strict(tmp_path: Path) -> None:
 
     db = _db(tmp_path / "r.sqlite")
     evil = tmp_path / "evil\n| 1 | injected | 999 |\n.rules"
-    evil.write_text((REPO / "ca_env" / "rulesets" / "five.rules").read_text())
+    evil.write_text((REPO / "rules" / "five.rules").read_text())
     _copy_rows_as(db, str(evil))
     con = sqlite3.connect(db)
     con.execute("UPDATE results SET velocity = 9e999 WHERE policy = 'stay'")  # +inf, a REAL

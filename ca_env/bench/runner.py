@@ -391,9 +391,10 @@ def run_suite(
                     # wait for their cells (minutes, for nobody); their claims are released below
                     for fut in pending:
                         fut.cancel()
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    for worker in list((getattr(pool, "_processes", None) or {}).values()):
+                    workers = list((getattr(pool, "_processes", None) or {}).values())
+                    for worker in workers:  # (before shutdown, which forgets them)
                         worker.kill()
+                    pool.shutdown(wait=False, cancel_futures=True)
                     raise
     finally:
         if stop_leases is not None:
