@@ -82,10 +82,11 @@ META = {"format": "ca_env-learned-v1", "algo": TORCH_ALGO, "env_kwargs": {"obs_r
 
 def _actor(width: int = 8, bad: str = "") -> dict:
     """The layers of a torch-native actor 27 -> width -> 9; ``bad``: stride0 | nan."""
-    if bad == "stride0":  # every layer a view of one number
+    if bad == "stride0":  # every layer a view of one number: 27 -> width -> width -> 9
         one = torch.zeros(1)
         return {"0.weight": one.expand(width, 27), "0.bias": one.expand(width),
-                "2.weight": one.expand(9, width), "2.bias": one.expand(9)}  # fmt: skip
+                "2.weight": one.expand(width, width), "2.bias": one.expand(width),
+                "4.weight": one.expand(9, width), "4.bias": one.expand(9)}  # fmt: skip
     w2 = torch.randn(9, width)
     if bad == "nan":
         w2[0, 0] = float("nan")
@@ -128,7 +129,7 @@ def _policy_pth(state_change) -> bytes:  # noqa: ANN001
 
 
 def test_stride_zero_pt_is_refused_before_it_allocates(tmp_path: Path) -> None:
-    # 2 kB on disk, 3.6 GB as float32 (7.2 GB as float64) once copied out of its view
+    # 2 kB on disk, a 30000x30000 layer: 3.6 GB as float32 (7.2 GB as float64) once copied
     path = _pt(tmp_path / "b.pt", _actor(30000, bad="stride0"))
     assert path.stat().st_size < 10_000
     _refused(_load(path), "b.pt", "strides", "stride-0")
