@@ -83,7 +83,9 @@ def _read_member(archive: zipfile.ZipFile, name: str, cap: int, path: Path) -> b
 
 #: deepest nesting of arrays and objects a JSON member may have (the project's own are < 10 deep)
 MAX_JSON_DEPTH = 64
-_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+# unrolled (a repeat of one character class per run of plain characters): an alternation repeated
+# per character would keep a backtracking frame per character, gigabytes on a 60 MB string
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"')
 
 
 def json_depth(data: bytes) -> int:
