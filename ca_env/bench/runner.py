@@ -389,8 +389,14 @@ def run_suite(
                             del pending[fut]
                             finish_unit(fut.result())
                 except BaseException:
+                    # Ctrl-C or SIGTERM to this process alone: end the workers now rather than
+                    # wait for their cells (minutes, for nobody); their claims are released below
                     for fut in pending:
                         fut.cancel()
+                    workers = list((getattr(pool, "_processes", None) or {}).values())
+                    for worker in workers:  # (before shutdown, which forgets them)
+                        worker.kill()
+                    pool.shutdown(wait=False, cancel_futures=True)
                     raise
     finally:
         if stop_leases is not None:

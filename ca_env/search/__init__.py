@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import argparse
 import importlib.resources
-import json
 import sys
 from pathlib import Path
 
+from ca_env.core import strict_json
 from ca_env.rulelang import BUILTIN_RULE_SETS, load_rules
 from ca_env.search.engine import (
     ALL_MOVES,
@@ -146,6 +146,35 @@ def _split(text: str) -> tuple[str, ...]:
     return tuple(t for t in (s.strip() for s in text.split(",")) if t)
 
 
+#: the edit kinds ``--edits`` may weigh (:func:`ca_env.search.engine.mutate` draws one by weight)
+EDIT_KINDS = ("flip", "move", "drop", "add", "clone")
+
+
+def parse_edits(text: str) -> dict[str, float]:
+    """``--edits flip=6,move=1`` -> weights: each a known kind, a finite number >= 0, at least one
+    of them positive (a NaN or all-zero weight would make every draw fail deep in the search)."""
+    import math
+
+    weights: dict[str, float] = {}
+    for item in _split(text):
+        kind, eq, value = item.partition("=")
+        kind = kind.strip()
+        if kind not in EDIT_KINDS or not eq:
+            raise ValueError(
+                f"--edits: {item!r} must read KIND=WEIGHT with KIND one of {', '.join(EDIT_KINDS)}"
+            )
+        try:
+            weight = float(value)
+        except ValueError:
+            raise ValueError(f"--edits: weight of {kind} must be a number, got {value!r}") from None
+        if not math.isfinite(weight) or weight < 0:
+            raise ValueError(f"--edits: weight of {kind} must be a finite number >= 0, got {value!r}")
+        weights[kind] = weight
+    if not any(w > 0 for w in weights.values()):
+        raise ValueError(f"--edits: at least one edit kind needs a positive weight, got {text!r}")
+    return weights
+
+
 def cmd_search(args: argparse.Namespace) -> int:
     base = load_genome(args.rules)
     defaults = {"rounds": args.rounds, "seeds": args.seeds}
@@ -170,12 +199,12 @@ def cmd_search(args: argparse.Namespace) -> int:
         max_rules=args.max_rules,
         pool=pool,
         frozen=_split(args.freeze),
-        weights={k: float(v) for k, _, v in (e.partition("=") for e in _split(args.edits))},
+        weights=parse_edits(args.edits),
     )
 
     def show(entry: dict) -> None:
         if not args.quiet:
-            print(json.dumps(entry), file=sys.stderr)
+            print(strict_json.dumps(entry), file=sys.stderr)
 
     result = search(
         base,
@@ -192,11 +221,12 @@ def cmd_search(args: argparse.Namespace) -> int:
     if args.out:
         Path(args.out).write_text(best.text())
     if args.log:
-        Path(args.log).write_text(json.dumps(result.as_dict(), indent=1) + "\n")
+        Path(args.log).write_text(strict_json.dumps(result.as_dict(), indent=1) + "\n")
     ev = result.evaluation
     print(
-        json.dumps(
+        strict_json.dumps(
             {
+                **({"interrupted": True} if result.interrupted else {}),
                 "best_cost": round(ev.cost, 4),
                 "clean": ev.clean,
                 "verified": ev.verified,
@@ -207,4 +237,11 @@ def cmd_search(args: argparse.Namespace) -> int:
             }
         )
     )
+    if result.interrupted:
+        print(
+            f"ca-env: interrupted after {len(result.log) - 1} of {args.budget} candidates; "
+            f"wrote the best so far{' to ' + args.out if args.out else ''}{' and the log to ' + args.log if args.log else ''}",
+            file=sys.stderr,
+        )
+        return 130
     return 0 if ev.clean and not any(v["violated"] for v in ev.verify) else 1
