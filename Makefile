@@ -29,6 +29,9 @@ SLOW := "--policy random" \
 	"--policy switch" \
 	"--policy baselines/learned/mppo-sync-shield-r1.zip --tasks flat-3x2 flat-10x5" \
 	"--policy baselines/learned/mppo-spaced-shield-r1.zip"
+#: the policies beyond FAST the report may re-run for its GIFs (a database names paths of its choosing,
+#: so `bench report` loads only the built-in policies and those named)
+GIF_POLICIES := --policy baselines/learned/mppo-spaced-shield-r1.zip
 RUN_DB := out/leaderboard/results.sqlite
 BENCH = OMP_WAIT_POLICY=passive NUMBA_NUM_THREADS=1 $(BIN)/ca-env bench
 
@@ -40,14 +43,14 @@ run: $(STAMP)  ## benchmark the reference policies, write out/leaderboard/ (tabl
 	test -f $(RUN_DB) || cp leaderboard/results.sqlite $(RUN_DB)
 	$(BENCH) run --db $(RUN_DB) --rerun --no-report $(FAST)
 	for p in $(SLOW); do $(BENCH) run --db $(RUN_DB) --no-report $$p || exit 1; done
-	$(BENCH) report --db $(RUN_DB) --out out/leaderboard
+	$(BENCH) report --db $(RUN_DB) --out out/leaderboard $(FAST) $(GIF_POLICIES)
 	$(BENCH) show --db $(RUN_DB)
 
 # Refresh the committed leaderboard/ (and the README figures drawn from it): the explicit step.
 leaderboard: $(STAMP)  ## evaluate what is missing into leaderboard/, rewrite it and the README figures
 	$(BENCH) run --db leaderboard/results.sqlite --no-report $(FAST)
 	for p in $(SLOW); do $(BENCH) run --db leaderboard/results.sqlite --no-report $$p || exit 1; done
-	$(BENCH) report --db leaderboard/results.sqlite --out leaderboard --docs README.md baselines/README.md
+	$(BENCH) report --db leaderboard/results.sqlite --out leaderboard --docs README.md baselines/README.md $(FAST) $(GIF_POLICIES)
 	$(BENCH) show --db leaderboard/results.sqlite
 
 # Two pytest workers on two cores: each runs numba single-threaded, and OpenMP threads sleep

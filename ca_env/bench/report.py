@@ -459,8 +459,8 @@ def _columns(rows: list[list[str]], left: tuple[int, ...]) -> list[str]:
     ]
 
 
-def _pct(x: float) -> str:
-    return "-" if math.isnan(x) else f"{x:.1%}"
+def _pct(x: float | None) -> str:
+    return "-" if x is None or math.isnan(x) else f"{x:.1%}"
 
 
 def _lineage_text(p: PolicyResult) -> str:
@@ -1322,7 +1322,7 @@ def doc_block(board: dict[str, Any], name: str) -> str:
         lines = [
             f"Leaderboard, {suite}: score = 100 x the mean of normalised run scores over the "
             f"{len(board['splits']['test'])} held-out test tasks (a run that splits or leaves the ground "
-            "fails and scores -2), 95% stratified bootstrap interval; train = the same over the "
+            f"fails and scores {scoring.FAIL_SCORE:g}), 95% stratified bootstrap interval; train = the same over the "
             f"{len(board['splits']['train'])} train tasks; failed = share of test runs that failed; "
             "(n) = a budget, not comparable.",
             "",
@@ -1335,7 +1335,7 @@ def doc_block(board: dict[str, Any], name: str) -> str:
             runs = f"{r['runs']} ({len(r['tasks'])}/{total} tasks)" if not r["complete"] else str(r["runs"])
             lin = r["lineage"].get("kind", "unknown")
             lines.append(
-                f"| {rank} | {r['policy']} | {r['score']:.1f} | [{r['ci95'][0]:.1f}, {r['ci95'][1]:.1f}] | "
+                f"| {rank} | {r['policy']} | {_fmt(r['score'])} | [{_fmt(r['ci95'][0])}, {_fmt(r['ci95'][1])}] | "
                 f"{_fmt(r['splits']['train']['score'])} | {_pct(r['failure_rate'])} | {lin} | {runs} |"
             )
         return "\n".join(lines)
