@@ -1,4 +1,6 @@
-"""The ``ca-env`` command line: the table :data:`SUBCOMMANDS` names every sub-command.
+"""ca-env: simulate, verify, benchmark and search rule sets of lattice robots.
+
+The table ``SUBCOMMANDS`` names every sub-command; only the one being run is imported.
 
 Bad input (a malformed rule file, an impossible shape, an unknown terrain, an out-of-range
 argument) prints one line ``ca-env: error: ...`` and exits with status 2.
@@ -21,6 +23,13 @@ EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 #: ``simulate`` shows a progress bar for runs of at least this many rounds (on a terminal)
 PROGRESS_ROUNDS = 10_000
+
+
+#: what a slow first run says (on a terminal) while numba compiles
+COMPILE_NOTICE = (
+    "ca-env: compiling the simulator's numba kernels (first run after an install only: about a minute "
+    "on 2 cores, cached afterwards; `ca-env warmup` compiles them all at once)..."
+)
 
 
 class CliError(Exception):
@@ -52,33 +61,34 @@ def _byte_count(text: str) -> int:
 
 
 def package_version() -> str:
-    """The installed distribution's version (``ca-env --version``)."""
-    from importlib.metadata import PackageNotFoundError, version
+    """The package's version (``ca-env --version``): ``ca_env.__version__``, the one place it is
+    written (pyproject reads it too)."""
+    from ca_env import __version__
 
-    try:
-        return version("ca-env")
-    except PackageNotFoundError:  # run from a source tree that was never installed
-        return "unknown"
+    return __version__
 
 
 @contextlib.contextmanager
-def compile_notice(stream: TextIO | None = None, after: float = 1.0) -> Iterator[None]:
-    """Print one line to ``stream`` (stderr) if the block is still running after ``after``
-    seconds: the first run compiles the numba kernels for about 20 s (later runs load them from
-    numba's on-disk cache), and silence that long looks like a hang. Only on a terminal."""
+def compile_notice(
+    stream: TextIO | None = None, after: float = 1.0, cold: bool | None = None
+) -> Iterator[None]:
+    """Print :data:`COMPILE_NOTICE` once to ``stream`` (stderr) if the block is still running
+    after ``after`` seconds and numba's cache is ``cold`` (by default: the simulator's main
+    kernel has no compiled version on disk yet, see :func:`ca_env.warmup.cache_is_cold`): the
+    first run after an install compiles the kernels it needs (about a minute on a 2-core
+    machine; later runs load them from numba's on-disk cache in about a second), and silence
+    that long looks like a hang. Only on a terminal."""
     stream = sys.stderr if stream is None else stream
     timer = None
     if stream.isatty():
-        timer = threading.Timer(
-            after,
-            lambda: print(
-                "ca-env: compiling the simulator kernels (first run only; cached afterwards)...",
-                file=stream,
-                flush=True,
-            ),
-        )
-        timer.daemon = True
-        timer.start()
+        if cold is None:
+            from ca_env.warmup import cache_is_cold
+
+            cold = cache_is_cold()
+        if cold:
+            timer = threading.Timer(after, lambda: print(COMPILE_NOTICE, file=stream, flush=True))
+            timer.daemon = True
+            timer.start()
     try:
         yield
     finally:
@@ -93,7 +103,7 @@ def add_simulate_parser(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "simulate",
-        help="run a rule set on a robot and report what happened",
+        help=SUBCOMMANDS["simulate"][0],
         description="Run a rule set under a scheduler and print metrics (see --json).",
     )
     p.add_argument("--rules", default="five", help="five, eight, twentytwo or a path to a .rules file")
@@ -136,8 +146,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.max_bytes is not None:
         os.environ[MAX_BYTES_ENV] = str(args.max_bytes)
     try:
-        with compile_notice():
-            return _simulate(args)
+        return _simulate(args)
     finally:  # main() may be called again in this process (tests, notebooks)
         if saved is None:
             os.environ.pop(MAX_BYTES_ENV, None)
@@ -253,54 +262,124 @@ class _OneLineErrorParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"ca-env: error: {self.prog}: {message}\n")
 
 
-def _add_verify_parser(sub: argparse._SubParsersAction) -> None:
-    from ca_env.verify import add_parser
-
-    add_parser(sub)
-
-
-def _add_search_parser(sub: argparse._SubParsersAction) -> None:
-    from ca_env.search import add_parser
-
-    add_parser(sub)
+def add_warmup_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "warmup",
+        help=SUBCOMMANDS["warmup"][0],
+        description="Compile every numba kernel of ca_env once (into numba's on-disk cache), so that "
+        "no later command waits for the compiler. Prints what it compiles and how long each part took.",
+    )
+    p.set_defaults(handler=cmd_warmup)
 
 
-def _add_bench_parser(sub: argparse._SubParsersAction) -> None:
-    from ca_env.bench.cli import add_bench_parser
+def cmd_warmup(args: argparse.Namespace) -> int:
+    from ca_env.warmup import warmup
 
-    add_bench_parser(sub)
+    warmup(report=lambda line: print(line, flush=True))
+    return 0
 
 
-#: Every sub-command and the function that registers its parser (each sets its own handler).
-SUBCOMMANDS: dict[str, Callable[[argparse._SubParsersAction], None]] = {
-    "simulate": add_simulate_parser,
-    "verify": _add_verify_parser,
-    "bench": _add_bench_parser,
-    "search": _add_search_parser,
+#: Every sub-command: its one-line help and the ``module:function`` that registers its full parser
+#: (each sets its own handler). Only the command being run is imported, so ``ca-env --help`` and
+#: ``ca-env simulate`` load nothing of ``bench`` or ``search``, and a command whose optional extra
+#: is missing fails alone, with one line (:func:`missing_extra`).
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("run a rule set on a robot and report what happened", "ca_env.cli:add_simulate_parser"),
+    "verify": ("prove or refute a rule set on every schedule, for a small robot", "ca_env.verify:add_parser"),
+    "bench": (
+        "benchmark policies on a versioned suite and write the leaderboard",
+        "ca_env.bench.cli:add_bench_parser",
+    ),
+    "search": (
+        "search for rule-set variants: mutate, screen in the simulator, verify survivors",
+        "ca_env.search:add_parser",
+    ),
+    "warmup": (
+        "compile every numba kernel once, so no later command waits for it",
+        "ca_env.cli:add_warmup_parser",
+    ),
+}
+
+#: top-level modules of the optional extras -> the extra that installs them
+OPTIONAL_MODULES = {
+    "matplotlib": "bench",
+    "rliable": "bench",
+    "pandas": "bench",
+    "torch": "rl",
+    "stable_baselines3": "rl",
+    "sb3_contrib": "rl",
+    "tyro": "rl",
+    "tensorboard": "rl",
+    "ray": "ray",
+    "mkdocs": "docs",
+    "torchrl": "torchrl",
+    "tensordict": "torchrl",
+    "benchmarl": "torchrl",
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
+def missing_extra(exc: ModuleNotFoundError, command: str | None = None) -> str:
+    """The one line for a module that is not installed: which extra brings it, or, for a module
+    of ca_env itself, that the install is broken."""
+    name = (exc.name or "").split(".")[0]
+    what = f"`ca-env {command}`" if command else "this command"
+    if name in OPTIONAL_MODULES:
+        extra = OPTIONAL_MODULES[name]
+        return f"{what} needs {name}, from the optional extra {extra!r}: pip install 'ca-env[{extra}]'"
+    if name == "ca_env":
+        return f"this install of ca-env lacks the module {exc.name} (a broken install: reinstall ca-env)"
+    return f"{what} needs the module {exc.name!r}, which is not installed"
+
+
+def _load(target: str) -> Callable[[argparse._SubParsersAction], None]:
+    import importlib
+
+    module, _, function = target.partition(":")
+    return getattr(importlib.import_module(module), function)
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The sub-command an argument list names (the first argument not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The parser, with the full sub-parser of the command ``argv`` names (every command's full
+    sub-parser when ``argv`` is None) and a one-line entry for each of the others."""
     parser = _OneLineErrorParser(prog="ca-env", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"ca-env {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in SUBCOMMANDS.values():
-        add(sub)
+    chosen = None if argv is None else _command_of(argv)
+    for name, (help_, target) in SUBCOMMANDS.items():
+        if argv is None or name == chosen:
+            _load(target)(sub)
+        else:
+            sub.add_parser(name, help=help_)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser(argv).parse_args(argv)
+    except ModuleNotFoundError as exc:
+        print(f"ca-env: error: {missing_extra(exc, _command_of(argv))}", file=sys.stderr)
+        return EXIT_USAGE
     from ca_env.core.limits import MAX_BYTES_ENV
     from ca_env.core.terrain import TerrainError
     from ca_env.core.world import ShapeError
     from ca_env.rulelang import RuleFileError
 
     try:
-        return int(args.handler(args) or 0)
+        if args.command == "warmup":  # says what it compiles itself
+            return int(args.handler(args) or 0)
+        with compile_notice():
+            return int(args.handler(args) or 0)
     except (CliError, RuleFileError, TerrainError, ShapeError, ValueError, OSError) as exc:
         print(f"ca-env: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ModuleNotFoundError as exc:
+        print(f"ca-env: error: {missing_extra(exc, _command_of(argv))}", file=sys.stderr)
         return EXIT_USAGE
     except MemoryError:
         print(

@@ -4,17 +4,17 @@ Ctrl-C with what they have."""
 
 from __future__ import annotations
 
-import _thread
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 import tracemalloc
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ca_env.cli import compile_notice, main
@@ -80,11 +80,27 @@ def test_map_origin_out_of_integer_range_is_a_terrain_error(tmp_path: Path) -> N
 
 @pytest.mark.skipif(not os.path.exists("/dev/zero"), reason="needs /dev/zero")
 def test_map_from_an_endless_file_reads_at_most_the_cap(monkeypatch: pytest.MonkeyPatch) -> None:
+    import ca_env.core.terrain as terrain
+
     monkeypatch.setenv(MAX_BYTES_ENV, "64M")
-    began = time.perf_counter()
+    asked: list[int] = []
+    real = terrain.read_capped
+
+    def spy(stream, cap, what):  # what parse_terrain reads, counted at the stream
+        read = stream.read
+
+        class Counting:
+            def read(self, n: int) -> bytes:
+                part = read(n)
+                asked.append(len(part))
+                return part
+
+        return real(Counting(), cap, what)
+
+    monkeypatch.setattr(terrain, "read_capped", spy)
     with pytest.raises(MemoryBoundError, match="map file '/dev/zero' is larger than 8.0 MiB"):
         parse_terrain("map:/dev/zero")
-    assert time.perf_counter() - began < 5
+    assert sum(asked) == 8 * 1024**2 + 1  # the cap and one byte more: never the endless rest
 
 
 def test_big_map_file_is_refused_from_its_size(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -198,24 +214,52 @@ def test_version(capsys: pytest.CaptureFixture[str]) -> None:
 
 
 # ----------------------------------------------------------------------------- long runs
-def test_long_run_stops_within_a_second_of_ctrl_c_with_what_it_has() -> None:
+def test_long_run_stops_at_the_next_chunk_on_ctrl_c_with_what_it_has() -> None:
+    """Ctrl-C is a KeyboardInterrupt that Python raises between two compiled chunks (numba does
+    not see signals): the run stops at that chunk's round boundary, every world at one round."""
     sim = Simulator(load_rules("five"), shape="10x5", batch=4)
-    sim.run(2)  # compiled (or loaded from numba's cache) before the clock starts
     seen: list[int] = []
-    timer = threading.Timer(0.5, _thread.interrupt_main)
-    began = time.perf_counter()
-    timer.start()
+
+    def progress(done: int) -> None:  # Ctrl-C lands while the third chunk's report runs
+        seen.append(done)
+        if len(seen) == 3:
+            raise KeyboardInterrupt
+
     with pytest.raises(KeyboardInterrupt):
-        sim.run(10**12, progress=seen.append)
-    stopped = time.perf_counter() - began
-    timer.cancel()
-    assert stopped < 1.5, stopped
-    assert sim.rounds > 2 and seen and seen == sorted(seen)
+        sim.run(10**12, progress=progress)
+    assert sim.rounds == seen[-1] > 0 and seen == sorted(seen)
     assert len({s.rounds for s in sim.summaries()}) == 1  # every world at the same round boundary
     sim.world.check_invariants()
     before = sim.rounds
     sim.run(10)  # and it carries on from there
     assert sim.rounds == before + 10
+
+
+def test_chunks_follow_the_clock_so_ctrl_c_is_seen_within_a_chunk(monkeypatch: pytest.MonkeyPatch) -> None:
+    """How soon Ctrl-C is seen is bounded by the chunk's length, which the run keeps near
+    CHUNK_SECONDS whatever the machine's speed: chunks double while they are quick and halve
+    while they are slow. A fake clock plays a fast and a slow machine."""
+    import ca_env.core.simulator as simulator
+
+    class Clock:
+        def __init__(self, step: float) -> None:
+            self.t, self.step = 0.0, step
+
+        def perf_counter(self) -> float:
+            self.t += self.step / 2  # two reads a chunk: one chunk takes `step` seconds
+            return self.t
+
+    for step, expect in ((0.0, "grows"), (10 * simulator.CHUNK_SECONDS, "shrinks")):
+        monkeypatch.setattr(simulator, "time", Clock(step))
+        sim = Simulator(load_rules("five"), shape="4x2")
+        seen: list[int] = []
+        sim.run(600, progress=seen.append)
+        sizes = np.diff([0, *seen])
+        if expect == "grows":
+            assert list(sizes[:4]) == [16, 32, 64, 128]
+        else:
+            assert list(sizes[:6]) == [16, 8, 4, 2, 1, 1]
+        assert seen[-1] == 600
 
 
 def test_progress_reaches_the_total_and_chunks_change_nothing() -> None:
@@ -234,11 +278,40 @@ def _cli() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "ca_env.cli"]
 
 
+def test_cli_ctrl_c_reports_the_partial_run_and_exits_130(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The CLI's handling, in process: Ctrl-C during the run (raised at a chunk boundary, as the
+    signal is) prints the rounds done as JSON, one line on stderr, and exits 130."""
+    import ca_env.cli as cli
+
+    real = cli._progress_bar
+
+    @contextlib.contextmanager
+    def interrupting(rounds: int):
+        with real(rounds) as update:
+
+            def progress(done: int) -> None:
+                update(done)
+                if done >= 50:
+                    raise KeyboardInterrupt
+
+            yield progress
+
+    monkeypatch.setattr(cli, "_progress_bar", interrupting)
+    code, out, err = run_cli(capsys, "simulate", "--rounds", "1000000000000", "--json")
+    assert code == 130, err
+    result = json.loads(out)
+    assert result["interrupted"] is True and 50 <= result["rounds"] < 10**12
+    assert err.strip().endswith(f"interrupted after {result['rounds']} of 1000000000000 rounds")
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
-def test_cli_ctrl_c_reports_the_partial_run_and_exits_130() -> None:
+def test_cli_sigint_reaches_the_handler_in_a_real_process() -> None:
+    """The same through a real SIGINT to a real ``ca-env`` process: exit 130 with the partial
+    JSON. The signal is sent once the child is well into its run (after twice the time a child
+    takes to start here); no bound on how fast it stops is asserted (a loaded machine decides)."""
     Simulator(load_rules("five"), shape="10x5").run(1)  # numba's on-disk cache is warm for the child
-    # how long a child takes to start here (imports, cache loads): the signal must come after that,
-    # and a loaded machine (other test workers) can take several seconds
     began = time.perf_counter()
     subprocess.run([*_cli(), "simulate", "--rounds", "1", "--json"], capture_output=True, check=True)
     startup = time.perf_counter() - began
@@ -249,10 +322,8 @@ def test_cli_ctrl_c_reports_the_partial_run_and_exits_130() -> None:
         text=True,
     )
     time.sleep(max(6.0, 2 * startup + 2))
-    sent = time.perf_counter()
     proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=30)
-    assert time.perf_counter() - sent < 2.0
+    out, err = proc.communicate(timeout=300)  # a hang guard, not a speed requirement
     assert proc.returncode == 130, err
     result = json.loads(out)
     assert result["interrupted"] is True and 0 < result["rounds"] < 10**12
@@ -274,14 +345,31 @@ class _Tty:
         pass
 
 
-def test_compile_notice_only_when_slow_and_on_a_terminal() -> None:
-    quick, slow, piped = _Tty(True), _Tty(True), _Tty(False)
-    with compile_notice(quick, after=0.5):
+def test_compile_notice_only_when_slow_cold_and_on_a_terminal() -> None:
+    """The notice is printed once, while the block still runs, when the cache is cold and the
+    stream a terminal; never when the block ends first, the cache is warm, or output is piped."""
+    quick, slow, warm, piped = _Tty(True), _Tty(True), _Tty(True), _Tty(False)
+    with compile_notice(quick, after=3600, cold=True):
         pass
-    with compile_notice(slow, after=0.05):
-        time.sleep(0.3)
-    with compile_notice(piped, after=0.05):
-        time.sleep(0.3)
-    time.sleep(0.6)
-    assert quick.text == "" and piped.text == ""
-    assert slow.text.count("\n") == 1 and "compiling" in slow.text
+    with compile_notice(slow, after=0.0, cold=True):
+        for _ in range(1000):  # wait (at most a generous while) for the timer thread to print
+            if slow.text:
+                break
+            time.sleep(0.01)
+    with compile_notice(warm, after=0.0, cold=False):
+        time.sleep(0.05)
+    with compile_notice(piped, after=0.0, cold=True):
+        time.sleep(0.05)
+    assert quick.text == "" and warm.text == "" and piped.text == ""
+    assert slow.text.count("\n") == 1 and "compiling" in slow.text and "about a minute" in slow.text
+
+
+def test_cold_cache_is_detected(monkeypatch: pytest.MonkeyPatch) -> None:
+    import ca_env.warmup as warmup
+
+    monkeypatch.setattr(warmup, "_cached_on_disk", lambda d: False)
+    from ca_env.core import kernels
+
+    assert warmup.cache_is_cold() is (not kernels.run_rule_rounds.signatures)
+    monkeypatch.setattr(warmup, "_cached_on_disk", lambda d: True)
+    assert warmup.cache_is_cold() is False

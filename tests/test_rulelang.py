@@ -219,15 +219,25 @@ def _many_rules(n: int, overlap_at: int | None = None) -> str:
     return "\n".join(lines)
 
 
-def test_exclusivity_check_is_fast_and_reports_the_first_pair(tmp_path: Path) -> None:
-    import time
+def test_exclusivity_check_is_not_pairwise_and_reports_the_first_pair(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The check reads each rule's tests once per cell (bit boards over all rules), never once
+    per pair of rules: the pairwise scan took 6.2 s on 2,000 rules."""
+    from ca_env.rulelang import language, parse_rules
 
-    from ca_env.rulelang import parse_rules
+    calls = {"n": 0}
+    real = language.Rule.allowed
 
-    text = _many_rules(2000)  # the pairwise scan took 6.2 s on 2,000 rules
-    began = time.perf_counter()
-    assert len(parse_rules(text).rules) == 2000
-    assert time.perf_counter() - began < 3.0
+    def counted(self, *args):
+        calls["n"] += 1
+        return real(self, *args)
+
+    monkeypatch.setattr(language.Rule, "allowed", counted)
+    parsed = parse_rules(_many_rules(2000))
+    assert len(parsed.rules) == 2000
+    cells = len({o for rule in parsed.rules for o in rule.cells})
+    assert calls["n"] <= 2000 * cells  # linear in the rules (a pairwise scan: 2000 x 1999 / 2 pairs)
     with pytest.raises(RuleFileError, match=r"rules R5 \(line 30\) and R300 can match") as info:
         parse_rules(_many_rules(301, overlap_at=5))
     assert info.value.line == 4 + 300 * 5 + 1

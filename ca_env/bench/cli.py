@@ -144,6 +144,8 @@ def _report_inputs() -> dict[str, Path]:
     and seed are unchanged) and the learning-curve CSVs beside the shipped checkpoints."""
     from ca_env.bench.identity import REPO_ROOT
 
+    if REPO_ROOT is None:  # an installed package: no committed GIFs or curves to reuse
+        return {}
     return {"gif_cache": REPO_ROOT / COMMITTED_OUT, "curves_dir": REPO_ROOT / "baselines" / "learned"}
 
 

@@ -25,7 +25,18 @@ import importlib.resources
 from dataclasses import dataclass
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+
+def checkout_root() -> Path | None:
+    """The source checkout this package runs from (an editable install, or ``PYTHONPATH``), or
+    None for an installed wheel: nothing needs a checkout; paths inside one are stored relative
+    to it, so a database is the same whoever's checkout wrote it."""
+    root = Path(__file__).resolve().parents[2]
+    if (root / "pyproject.toml").is_file() and (root / "ca_env" / "__init__.py").is_file():
+        return root
+    return None
+
+
+REPO_ROOT: Path | None = checkout_root()
 #: names that are policies, not files (``make_policy`` and ``resolve_policy`` know them)
 NAMED_POLICIES = ("five", "eight", "twentytwo", "switch", "random", "stay")
 _PACKAGED_RULES = ("five", "eight", "twentytwo")
@@ -45,13 +56,15 @@ class PolicyIdentity:
 
 def canonical_spec(spec: str) -> str:
     """The one spelling of a runner spec: names stay, files become repo-relative POSIX paths
-    (absolute and resolved when outside the checkout)."""
+    (absolute and resolved when outside the checkout, or when there is no checkout)."""
     if spec in NAMED_POLICIES:
         return spec
     path = Path(spec).expanduser()
     if not path.exists():
         return spec
     resolved = path.resolve()
+    if REPO_ROOT is None:
+        return resolved.as_posix()
     try:
         return resolved.relative_to(REPO_ROOT).as_posix()
     except ValueError:
@@ -66,8 +79,10 @@ def _sha(*parts: bytes) -> str:
 
 
 def _path(spec: str) -> Path:
+    """A stored spec's file: relative specs are relative to the checkout (the current directory
+    when there is none)."""
     path = Path(spec)
-    return path if path.is_absolute() else REPO_ROOT / path
+    return path if path.is_absolute() or REPO_ROOT is None else REPO_ROOT / path
 
 
 def exported_from(rules_path: Path) -> Path | None:

@@ -26,7 +26,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from ca_env.bench.identity import canonical_spec
+from ca_env.bench.identity import REPO_ROOT, canonical_spec
 from ca_env.bench.protocol import (
     SCHEDULER,
     Evaluation,
@@ -41,7 +41,6 @@ from ca_env.bench.store import ResultStore, claim_owner, keep_leases
 from ca_env.bench.suite import Suite
 from ca_env.core.world import parse_shape
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
 #: values of ``run_suite(backend=...)`` / ``ca-env bench run --backend``
 BACKENDS = ("process", "ray")
 #: seconds a claim on a cell lasts unless its run renews it (every third of it, while it lives)
@@ -81,7 +80,10 @@ class Cell:
 
 
 def git_commit() -> str:
-    """``git rev-parse HEAD`` of the checkout the package runs from, or "unknown"."""
+    """``git rev-parse HEAD`` of the checkout the package runs from, or "unknown" for an installed
+    package (never the commit of whatever repository a venv happens to sit in)."""
+    if REPO_ROOT is None or not (REPO_ROOT / ".git").exists():
+        return "unknown"
     try:
         out = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10

@@ -1,0 +1,13 @@
+"""Package discovery (the rest of the metadata is in pyproject.toml).
+
+setuptools' ``packages.find`` in pyproject cannot add a package from another folder, and the
+rule files live in ``rules/`` (beside their tools and README) but install as ``ca_env.rulesets``;
+``ca_env.bench.courses`` is a folder of course maps (package data, no ``__init__.py``).
+"""
+
+from setuptools import find_packages, setup
+
+setup(
+    packages=[*find_packages(include=["ca_env", "ca_env.*"]), "ca_env.bench.courses", "ca_env.rulesets"],
+    package_dir={"ca_env.rulesets": "rules"},
+)
