@@ -113,6 +113,10 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     )
     report.set_defaults(handler=cmd_report)
 
+    from ca_env.bench.submit import add_parsers  # bench submit, bench merge
+
+    add_parsers(bsub, DEFAULT_SUITE, DEFAULT_DB)
+
 
 def _suite(version: str):
     from ca_env.bench.suite import get_suite

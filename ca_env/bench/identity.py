@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.resources
+import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -109,6 +110,14 @@ def policy_identity(spec: str) -> PolicyIdentity:
     if spec in NAMED_POLICIES:  # stay, random: defined by their class
         return PolicyIdentity(spec, _sha(f"ca_env.policies.base:{spec}".encode()), "python")
     path = _path(spec)
+    if not path.is_file() and _is_callable(spec):  # module:function: defined by its module's source
+        module = spec.partition(":")[0]
+        found = importlib.util.find_spec(module.split(".")[0]) and importlib.util.find_spec(module)
+        if found is None or not found.origin or not Path(found.origin).is_file():
+            raise FileNotFoundError(f"policy {spec!r}: no module {module!r}")
+        return PolicyIdentity(
+            spec.rpartition(":")[2], _sha(spec.encode(), Path(found.origin).read_bytes()), "python"
+        )
     if not path.is_file():
         raise FileNotFoundError(f"policy {spec!r}: no such file")
     if path.suffix == ".rules":
@@ -117,6 +126,12 @@ def policy_identity(spec: str) -> PolicyIdentity:
             return PolicyIdentity(source.stem, _sha(source.read_bytes()), "rules")
         return PolicyIdentity(path.stem, _sha(path.read_bytes()), "rules")
     return PolicyIdentity(path.stem, _sha(path.read_bytes()), "checkpoint")
+
+
+def _is_callable(spec: str) -> bool:
+    from ca_env.policies.callable import is_callable_spec
+
+    return is_callable_spec(spec)
 
 
 def identity_or_fallback(spec: str, digest: str) -> PolicyIdentity:

@@ -11,8 +11,9 @@ from ca_env.policies.rulesets import RulePolicy
 
 def make_policy(spec: str) -> Policy:
     """A policy from a name (``five``, ``eight``, ``twentytwo``, ``stay``, ``random``), a
-    rule-file path, an SB3 checkpoint (``.zip``, see ``POLICY_LOADERS``) or an RLlib checkpoint
-    directory (``train/rllib_ppo.py``)."""
+    rule-file path, an SB3 checkpoint (``.zip``, see ``POLICY_LOADERS``), an RLlib checkpoint
+    directory (``train/rllib_ppo.py``) or a Python callable ``module:function``
+    (:mod:`ca_env.policies.callable`)."""
     if spec == "stay":
         return StayPolicy()
     if spec == "random":
@@ -24,6 +25,10 @@ def make_policy(spec: str) -> Policy:
         from ca_env.policies.learned import LearnedPolicy
 
         return LearnedPolicy.load_rllib(spec)
+    from ca_env.policies.callable import is_callable_spec, load_callable
+
+    if is_callable_spec(spec) and not Path(spec).exists():  # module:function (runs that code)
+        return load_callable(spec)
     return RulePolicy(spec)
 
 
