@@ -36,6 +36,7 @@ TUTORIALS = {
     "cleanrl_parallel_env": (["--iterations", "2", "--num-steps", "32"], "iteration 2:", ("torch",)),
     "rllib_parallel_env": (["--iterations", "1"], "iteration 1:", ("ray", "torch")),
     "evaluate_on_ray": (["--tasks", "flat-3x2"], "'evaluated': 6", ("ray",)),
+    "submit_a_policy": (["--iterations", "2", "--num-steps", "16"], "(agent@", ("torch",)),
 }
 
 
@@ -184,6 +185,13 @@ def test_tutorial_runs(script: str, tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert expect in proc.stdout, proc.stdout[-3000:]
+    if script == "submit_a_policy":  # the place it prints is the board's it wrote
+        board = json.loads((tmp_path / "board" / "leaderboard.json").read_text(encoding="utf-8"))
+        ranking = [r["policy"] for r in board["ranking"]]
+        entry = board["ranking"][ranking.index("agent")]
+        line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("agent (agent@"))
+        assert f"rank {entry['rank']} of {len(ranking)}, score {entry['score']:.1f}" in line, line
+        assert len(ranking) > 2 and "iteration 2:" in proc.stdout
 
 
 def test_every_tutorial_is_run() -> None:
