@@ -1,9 +1,11 @@
 """Speed of the simulator core: module-updates per second for the 5-rule set, against C.
 
-Prints, in one run: the compiled core and ``benchmarks/limit.c`` (a plain C loop of the 5-rule
-set under random round-robin, one world, built here with ``cc -O3 -march=native -DSKIP`` when a
-C compiler is found) back to back on the same core, ``--repeat`` times each, with the median
-ratio per shape; the core at batch 256 on one thread and on two (the scaling); the pure-Python
+Prints, in one run: the compiled core and ``benchmarks/limit.c`` (the project's C reference of
+the random round-robin, one world, playing the 5-rule set's compiled table exported by
+``benchmarks/c_reference.py``: the same permutation draws, the same match plan, the same final
+positions, which ``tests/test_c_reference.py`` checks; built here with ``cc -O3 -march=native``
+when a C compiler is found) back to back on the same core, ``--repeat`` times each, with the
+median ratio per shape; the core at batch 256 on one thread and on two (the scaling); the pure-Python
 reference simulator of the tests; and the cost-per-round scaling in modules. Timings are
 wall-clock on whatever else the machine is doing (the load average is printed): compare
 figures from one run only.
@@ -17,10 +19,7 @@ import argparse
 import json
 import os
 import platform
-import re
-import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -32,6 +31,9 @@ import numba  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[0] / "tests"))
+sys.path.insert(0, str(HERE))
+
+import c_reference  # noqa: E402
 
 from ca_env.core.simulator import Simulator  # noqa: E402
 from ca_env.rulelang import load_rules  # noqa: E402
@@ -57,37 +59,32 @@ def time_core(
     return n * batch * rounds / elapsed, elapsed / rounds / batch * 1e6, sim.summary(0).velocity
 
 
-def build_c_loop(workdir: Path) -> Path | None:
-    """Compile limit.c with the skip test; None when no C compiler is on PATH."""
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if cc is None:
+def build_c_loop(workdir: Path) -> tuple[Path, Path] | None:
+    """Compile limit.c and export the 5-rule set's table for it; None when no C compiler is on PATH."""
+    exe = c_reference.build(workdir)
+    if exe is None:
         return None
-    exe = workdir / "limit"
-    subprocess.run([cc, "-O3", "-march=native", "-DSKIP", str(HERE / "limit.c"), "-o", str(exe)], check=True)
-    return exe
+    table = workdir / "five.table"
+    table.write_text(c_reference.export_tables(load_rules("five")), encoding="utf-8")
+    return exe, table
 
 
-def time_c(exe: Path, shape: str, seconds: float) -> tuple[float, float]:
-    """(module-updates per second, velocity) of the C loop, runs totalling about ``seconds``.
-
-    Its lattice is 8000 columns wide, so one run is capped to rounds the robot cannot walk off
-    (the caterpillar's speed is at most 1/(3h+1) a round) and runs are repeated instead."""
-    w, h = (int(v) for v in shape.split("x"))
-    cap = int(0.8 * (8000 - 20 - w) * (3 * h + 1))
+def time_c(built: tuple[Path, Path], shape: str, seconds: float) -> tuple[float, float]:
+    """(module-updates per second, velocity) of the C reference, runs totalling about ``seconds``
+    (each run from seed 0, as the core's; rounds doubling while the total is short)."""
+    exe, table = built
     rounds, updates, busy, vel = 64, 0.0, 0.0, float("nan")
+    n = 1
+    for v in shape.split("x"):
+        n *= int(v)
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
-        out = subprocess.run(
-            [str(exe), str(w), str(h), str(rounds)], capture_output=True, text=True, check=True
-        )
-        m = re.search(r"([\d.]+)M module-updates/s, velocity ([-\d.]+)", out.stdout)
-        if m is None:
-            raise RuntimeError(f"unexpected output of the C loop: {out.stdout!r}")
-        done = float(w * h * rounds)
+        got = c_reference.run(exe, table, shape, rounds, 0)
+        done = float(n * rounds)
         updates += done
-        busy += done / (float(m[1]) * 1e6)
-        vel = float(m[2])
-        rounds = min(rounds * 2, cap)
+        busy += done / got.updates_per_s
+        vel = got.velocity
+        rounds = min(rounds * 2, 1 << 16)
     return updates / busy, vel
 
 
