@@ -2,7 +2,8 @@
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
-EXTRAS ?= test,plots,rl,ray,docs
+# every extra of pyproject.toml (the core install needs none of them)
+EXTRAS ?= test,bench,rl,ray,docs,torchrl
 STAMP := $(VENV)/.installed-$(EXTRAS)
 
 .PHONY: run leaderboard test lint bench docs clean

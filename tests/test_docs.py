@@ -98,6 +98,15 @@ def test_generated_parts_come_from_the_code(site: Path) -> None:
     benchmark = (site / "benchmark" / "index.html").read_text(encoding="utf-8")
     if first_policy:  # whatever the board holds now is embedded, not a copy
         assert f"<td>{first_policy[1].strip()}</td>" in benchmark
+    from ca_env.bench import report
+    from ca_env.bench.suite import DEFAULT_SUITE, get_suite
+
+    start = (site / "getting-started" / "index.html").read_text(encoding="utf-8")
+    suite = get_suite(DEFAULT_SUITE)
+    assert f"suite <strong>{suite.version}</strong>" in start and f"{len(suite.tasks)} tasks" in start
+    for name in (report.PLOT_IQM, report.PLOT_SEEDS, report.PLOT_PROFILES):
+        assert name in start
+    assert "velocity.png" not in start and "connectivity.png" not in start
     for png in ("slide", "convex", "concave", "no-surface", "no-way-past", "obstacle"):
         assert (site / "model" / "moves" / f"{png}.png").is_file()
 

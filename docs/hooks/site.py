@@ -694,7 +694,44 @@ def part_see_also_model(_: str) -> str:
     return ""
 
 
+def part_run_facts(_: str) -> str:
+    """What `make run` does and writes, from the code: the default suite, its tasks and seeds,
+    the reference policies, the database and board paths, the plots, the Makefile's extras."""
+    from ca_env.bench import report
+    from ca_env.bench.cli import DEFAULT_DB, DEFAULT_OUT
+    from ca_env.bench.protocol import available_reference_policies
+    from ca_env.bench.suite import DEFAULT_SUITE, get_suite
+
+    suite = get_suite(DEFAULT_SUITE)
+    seeds = sorted({len(t.seeds) for t in suite.tasks})
+    cells = sum(len(t.seeds) for t in suite.tasks)
+    extras = re.search(r"^EXTRAS \?= (\S+)", (ROOT / "Makefile").read_text(encoding="utf-8"), re.M)
+    plots = [getattr(report, n) for n in sorted(dir(report)) if n.startswith("PLOT_")]
+    refs = ", ".join(f"`{p}`" for p in available_reference_policies())
+    return "\n".join(
+        [
+            f"`make run` evaluates the reference policies ({refs} and the shipped controllers of the "
+            f"Makefile's lists) on suite **{suite.version}**, the default: {len(suite.tasks)} tasks, "
+            f"{' or '.join(map(str, seeds))} seeds a task, {cells} cells a policy, under the paper's "
+            f"random round-robin. Results go to `{DEFAULT_DB}` (seeded from the committed "
+            f"`leaderboard/results.sqlite`, so only what changed is evaluated), the board to `{DEFAULT_OUT}/`; "
+            "the committed `leaderboard/` changes only with `make leaderboard`. The Makefile installs the "
+            f"extras `{extras[1] if extras else '?'}`.",
+            "",
+            "| file | what |",
+            "|---|---|",
+            f"| `{DEFAULT_DB}` | one row per policy x task x seed, with commit, env id, hardware and date; a killed run resumes |",
+            f"| `{DEFAULT_OUT}/LEADERBOARD.md` | the ranking, the scoring formula, the tasks, the details per task |",
+            f"| `{DEFAULT_OUT}/index.html` | the same as a page |",
+            f"| `{DEFAULT_OUT}/leaderboard.json` | the board as data |",
+            *(f"| `{DEFAULT_OUT}/{name}` | a plot of the board |" for name in plots),
+            f"| `{DEFAULT_OUT}/gifs/` | the GIFs of the tasks |",
+        ]
+    )
+
+
 PARTS = {
+    "run-facts": part_run_facts,
     "see-also-model": part_see_also_model,
     "moves": part_moves,
     "rule-errors": part_rule_errors,
