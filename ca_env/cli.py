@@ -28,7 +28,7 @@ PROGRESS_ROUNDS = 10_000
 #: what a slow first run says (on a terminal) while numba compiles
 COMPILE_NOTICE = (
     "ca-env: compiling the simulator's numba kernels (first run after an install only: about a minute "
-    "on 2 cores, cached afterwards; `ca-env warmup` compiles them all at once)..."
+    "on an idle 2-core machine, cached afterwards; `ca-env warmup` compiles them all at once)..."
 )
 
 

@@ -140,7 +140,11 @@ def _read_db(db: str | None) -> str:
     """``--db`` as given, else the last run's database, else the committed leaderboard's."""
     if db is not None:
         return db
-    return DEFAULT_DB if Path(DEFAULT_DB).exists() else COMMITTED_DB
+    if Path(DEFAULT_DB).exists():
+        return DEFAULT_DB
+    from ca_env.bench.submit import committed_board  # the checkout's, else the installed copy
+
+    return str(committed_board() or COMMITTED_DB)
 
 
 def _report_inputs() -> dict[str, Path]:
