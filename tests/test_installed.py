@@ -58,8 +58,8 @@ NEEDS = {
 def test_every_module_of_the_package_imports() -> None:
     """A module left out of the wheel (ca_env.search once was) fails here."""
     names = [m.name for m in pkgutil.walk_packages(ca_env.__path__, "ca_env.")]
-    assert {"ca_env.search", "ca_env.bench.submit", "ca_env.rulesets", "ca_env.verify"} <= set(names)
-    for name in names:
+    assert {"ca_env.search", "ca_env.bench.submit", "ca_env.verify", "ca_env.warmup"} <= set(names)
+    for name in [*names, "ca_env.rulesets"]:  # (an editable install maps rulesets from rules/)
         if name in NEEDS and not _has(NEEDS[name]):
             continue
         importlib.import_module(name)

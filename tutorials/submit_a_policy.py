@@ -37,6 +37,8 @@ from torch import nn
 from torch.distributions import Categorical
 
 import ca_env
+from ca_env.bench.submit import board_suites, committed_board
+from ca_env.bench.suite import DEFAULT_SUITE
 from ca_env.cli import main as ca_env_cli
 
 #: what the network sees and which moves it may take: recorded in the JSON beside the weights
@@ -105,7 +107,20 @@ def main() -> None:
     weights.with_suffix(".json").write_text(json.dumps({**network, "shield": ENV_KWARGS["shield"]}, indent=2))
     print(f"saved {weights} and {weights.with_suffix('.json')}")
 
-    command = ["bench", "submit", str(weights), "--out", str(args.out / "board"), "--no-progress"]
+    # the default suite, unless the committed board has no reference results of it yet
+    held = board_suites(committed_board())
+    suite = DEFAULT_SUITE if DEFAULT_SUITE in held else held[-1]
+    print(f"suite {suite} (the committed board holds {', '.join(held)})")
+    command = [
+        "bench",
+        "submit",
+        str(weights),
+        "--suite",
+        suite,
+        "--out",
+        str(args.out / "board"),
+        "--no-progress",
+    ]
     if args.tasks:
         command += ["--tasks", *args.tasks]
     print("$ ca-env " + shlex.join(command), flush=True)

@@ -272,6 +272,14 @@ class Placement:
         )
 
 
+def board_suites(db: Path) -> list[str]:
+    """The suite versions a results database holds rows of."""
+    from ca_env.bench.store import ResultStore
+
+    with ResultStore(db, readonly=True) as store:
+        return store.suites()
+
+
 def seed_database(out: Path, board: Path | None) -> Path:
     """``out/results.sqlite``: a copy of ``board`` (default: the committed board) unless it exists
     already (a resumed submission keeps what it has)."""
@@ -314,6 +322,14 @@ def submit(
     out.mkdir(parents=True, exist_ok=True)
     db = seed_database(out, board)
     spec = prepare_policy(policy, out, options)
+    held = board_suites(db)
+    if suite.version not in held:
+        print(
+            f"ca-env: warning: the board holds no results of suite {suite.version} (it holds "
+            f"{', '.join(held) or 'none'}): the policy is ranked against nothing of it; --suite "
+            f"{held[-1] if held else '...'} ranks it against the reference policies",
+            file=sys.stderr,
+        )
     with ResultStore(db) as store:
         run_suite(suite, store, [spec], tasks, workers=workers, progress=progress, seeds=seeds)
         rows = store.rows(suite.version)
