@@ -121,3 +121,13 @@ def test_a_missing_extra_is_one_line(tmp_path: Path) -> None:
         "ca-env: error: `ca-env bench` needs matplotlib, from the optional extra 'bench': "
         "pip install 'ca-env[bench]'"
     ]
+
+
+def test_every_policy_of_a_plot_has_its_own_colour_and_marker() -> None:
+    from ca_env.bench.report import policy_styles
+
+    names = [f"policy-{i}" for i in range(160)]
+    styles = policy_styles(names)
+    assert len(set(styles.values())) == 160  # no two alike
+    assert len({c for c, _ in list(styles.values())[:20]}) == 20  # the first 20: 20 colours
+    assert len({m for _, m in list(styles.values())[:8]}) == 8  # and markers that differ too

@@ -899,6 +899,17 @@ def _short(name: str) -> str:
     return name if len(name) <= 24 else name[:23] + "~"
 
 
+#: markers of the plots, combined with the 20 colours of matplotlib's tab20
+PLOT_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")
+
+
+def policy_styles(names: list[str]) -> dict[str, tuple[int, str]]:
+    """A (tab20 colour index, marker) per policy, in board order: distinct colours and markers
+    side by side, no pair repeated before 160 policies, so two policies never look alike."""
+    k = len(PLOT_MARKERS)
+    return {name: (i % 20, PLOT_MARKERS[(i // 20 + i) % k]) for i, name in enumerate(names)}
+
+
 def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list[Path]:
     """The leaderboard's pictures (legends outside the data, short names); returns the files."""
     import matplotlib
@@ -908,7 +919,9 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
 
     suite = board.suite
     policies = board.policies
-    colors = {p.policy: plt.get_cmap("tab10")(i % 10) for i, p in enumerate(policies)}
+    styles = policy_styles([p.policy for p in policies])
+    colors = {name: plt.get_cmap("tab20")(c) for name, (c, _) in styles.items()}
+    markers = {name: m for name, (_, m) in styles.items()}
     files = []
 
     def save(fig: Any, name: str) -> None:
@@ -925,7 +938,7 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
             centre,
             y,
             xerr=[[centre - p.ci95[0] / scoring.NORMALISER], [p.ci95[1] / scoring.NORMALISER - centre]],
-            fmt="o" if p.complete else "o",
+            fmt=markers[p.policy],
             mfc=colors[p.policy] if p.complete else "white",
             color=colors[p.policy],
             capsize=4,
@@ -951,7 +964,15 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
         runs = [np.array([s["score"] for s in tr.per_seed]) / scoring.NORMALISER for tr in p.tasks.values()]
         prof, lo, hi = scoring.performance_profile(runs, taus, reps=300)
         style = "-" if p.complete else "--"
-        ax.plot(taus, prof, style, color=colors[p.policy], label=_short(p.policy))
+        ax.plot(
+            taus,
+            prof,
+            style,
+            color=colors[p.policy],
+            marker=markers[p.policy],
+            markevery=13,
+            label=_short(p.policy),
+        )
         ax.fill_between(taus, lo, hi, color=colors[p.policy], alpha=0.15, linewidth=0)
     ax.set_xlabel("normalised score tau")
     ax.set_ylabel("share of runs with score > tau")
@@ -975,7 +996,7 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
             continue
         h = np.array([x for x, _ in pts], dtype=float)
         v = np.array([tr.velocity for _, tr in pts])
-        ax.plot(h, v, "o", color=colors[p.policy], label=_short(p.policy), alpha=0.8)
+        ax.plot(h, v, markers[p.policy], color=colors[p.policy], label=_short(p.policy), alpha=0.8)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xticks(hs, [str(h) for h in hs])
@@ -1018,7 +1039,12 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
                 continue
             vals = np.array([s["score"] for s in p.tasks[t].per_seed]) / scoring.NORMALISER
             ax.scatter(
-                i + jitter.uniform(-0.25, 0.25, len(vals)), vals, s=8, color=colors[p.policy], alpha=0.7
+                i + jitter.uniform(-0.25, 0.25, len(vals)),
+                vals,
+                s=8,
+                color=colors[p.policy],
+                alpha=0.7,
+                marker=markers[p.policy],
             )
             ax.plot([i - 0.35, i + 0.35], [vals.mean()] * 2, color="black", linewidth=1)
         ax.set_title(t, fontsize=8)
@@ -1027,7 +1053,9 @@ def write_plots(board: Board, out: Path, curves_dir: Path | None = None) -> list
     for ax in np.ravel(axes)[len(tasks) :]:
         ax.axis("off")
     handles = [
-        plt.Line2D([], [], marker="o", linestyle="", color=colors[p.policy], label=_short(p.policy))
+        plt.Line2D(
+            [], [], marker=markers[p.policy], linestyle="", color=colors[p.policy], label=_short(p.policy)
+        )
         for p in policies
     ]
     fig.legend(handles=handles, loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=8, frameon=False)
