@@ -111,6 +111,15 @@ def test_generated_parts_come_from_the_code(site: Path) -> None:
         assert (site / "model" / "moves" / f"{png}.png").is_file()
 
 
+def test_api_pages_show_no_raw_roles(site: Path) -> None:
+    pages = sorted((site / "api").rglob("*.html"))
+    assert len(pages) >= 6
+    for page in pages:
+        html = page.read_text(encoding="utf-8")
+        raw = re.findall(r":(?:class|func|meth|mod|data|attr|exc|obj):<code>", html)
+        assert not raw, (page.relative_to(site), len(raw))
+
+
 def _screenshot(page: Path, png: Path) -> None:
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     if browser is None:

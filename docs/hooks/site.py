@@ -288,6 +288,21 @@ def on_files(files: Files, config) -> Files:
     return files
 
 
+#: a Sphinx role as mkdocstrings renders it (Google-style docstrings keep roles as text)
+SPHINX_ROLE = re.compile(r":(?:class|func|meth|mod|data|attr|exc|obj):<code>~?([^<]*)</code>")
+
+
+def _role_name(match: re.Match) -> str:
+    name = match[1]
+    return f"<code>{name.rsplit('.', 1)[-1] if match[0].count('~') else name}</code>"
+
+
+def on_page_content(html: str, page, config, files) -> str:
+    """The docstrings' Sphinx roles (``:class:`X```) as plain code in the API pages, not as raw
+    role text (``tests/test_docs.py::test_api_pages_show_no_raw_roles``)."""
+    return SPHINX_ROLE.sub(_role_name, html)
+
+
 def on_page_markdown(markdown: str, page, config, files) -> str:
     """Replace each ``<!-- ca_env:NAME -->`` marker line with its generated part."""
 
