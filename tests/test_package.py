@@ -4,13 +4,15 @@ pyproject, every registered env id's history in CHANGELOG.md, a CITATION.cff tha
 from __future__ import annotations
 
 import re
-import tomllib
 from pathlib import Path
+
+import pytest
 
 import ca_env
 from ca_env.envs.registration import registry
 
 REPO = Path(__file__).resolve().parents[1]
+tomllib = pytest.importorskip("tomllib")  # Python 3.11+
 
 
 def test_version_lives_in_one_place() -> None:
