@@ -295,25 +295,38 @@ def cmd_warmup(args: argparse.Namespace) -> int:
     return 0
 
 
-#: Every sub-command: its one-line help and the ``module:function`` that registers its full parser
-#: (each sets its own handler). Only the command being run is imported, so ``ca-env --help`` and
-#: ``ca-env simulate`` load nothing of ``bench`` or ``search``, and a command whose optional extra
-#: is missing fails alone, with one line (:func:`missing_extra`).
-SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "simulate": ("run a rule set on a robot and report what happened", "ca_env.cli:add_simulate_parser"),
-    "verify": ("prove or refute a rule set on every schedule, for a small robot", "ca_env.verify:add_parser"),
-    "bench": (
-        "benchmark policies on a versioned suite and write the leaderboard",
-        "ca_env.bench.cli:add_bench_parser",
-    ),
+def _add_verify_parser(sub: argparse._SubParsersAction) -> None:
+    from ca_env.verify import add_parser
+
+    add_parser(sub)
+
+
+def _add_search_parser(sub: argparse._SubParsersAction) -> None:
+    from ca_env.search import add_parser
+
+    add_parser(sub)
+
+
+def _add_bench_parser(sub: argparse._SubParsersAction) -> None:
+    from ca_env.bench.cli import add_bench_parser
+
+    add_bench_parser(sub)
+
+
+#: Every sub-command: its one-line help and the function that registers its full parser (each
+#: sets its own handler, and imports its module only when called). Only the command being run is
+#: registered in full, so ``ca-env --help`` and ``ca-env simulate`` load nothing of ``bench`` or
+#: ``search``, and a command whose optional extra is missing fails alone, with one line
+#: (:func:`missing_extra`).
+SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse._SubParsersAction], None]]] = {
+    "simulate": ("run a rule set on a robot and report what happened", add_simulate_parser),
+    "verify": ("prove or refute a rule set on every schedule, for a small robot", _add_verify_parser),
+    "bench": ("benchmark policies on a versioned suite and write the leaderboard", _add_bench_parser),
     "search": (
         "search for rule-set variants: mutate, screen in the simulator, verify survivors",
-        "ca_env.search:add_parser",
+        _add_search_parser,
     ),
-    "warmup": (
-        "compile every numba kernel once, so no later command waits for it",
-        "ca_env.cli:add_warmup_parser",
-    ),
+    "warmup": ("compile every numba kernel once, so no later command waits for it", add_warmup_parser),
 }
 
 #: top-level modules of the optional extras -> the extra that installs them
@@ -347,13 +360,6 @@ def missing_extra(exc: ModuleNotFoundError, command: str | None = None) -> str:
     return f"{what} needs the module {exc.name!r}, which is not installed"
 
 
-def _load(target: str) -> Callable[[argparse._SubParsersAction], None]:
-    import importlib
-
-    module, _, function = target.partition(":")
-    return getattr(importlib.import_module(module), function)
-
-
 def _command_of(argv: Sequence[str]) -> str | None:
     """The sub-command an argument list names (the first argument not an option), if any."""
     return next((a for a in argv if not a.startswith("-")), None)
@@ -366,9 +372,9 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"ca-env {package_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     chosen = None if argv is None else _command_of(argv)
-    for name, (help_, target) in SUBCOMMANDS.items():
+    for name, (help_, add) in SUBCOMMANDS.items():
         if argv is None or name == chosen:
-            _load(target)(sub)
+            add(sub)
         else:
             sub.add_parser(name, help=help_)
     return parser

@@ -40,11 +40,11 @@ def _simulator() -> None:
 def _envs() -> None:
     import numpy as np
 
-    import ca_env
+    from ca_env.envs.registration import make, make_aec
 
     for schedule in ("round", "turns", "spaced"):
         for shield in ("none", "local"):
-            env = ca_env.make(
+            env = make(
                 "ca_env/Locomotion-v1", shape="3x2", max_cycles=3, schedule=schedule, shield=shield
             )
             obs, _ = env.reset(seed=0)
@@ -62,7 +62,7 @@ def _envs() -> None:
         for _ in range(3):
             scores = rng.random(mask.shape) * mask
             _, mask, legal, *_ = lattice.step(scores.argmax(axis=-1), legal)
-    env = ca_env.make_aec("ca_env/Locomotion-v0", shape="3x2", max_cycles=2)
+    env = make_aec("ca_env/Locomotion-v0", shape="3x2", max_cycles=2)
     env.reset(seed=0)
     for _agent in env.agent_iter():
         _, _, terminated, truncated, _ = env.last()
@@ -134,10 +134,8 @@ def kernels() -> dict[str, object]:
     """Every numba dispatcher defined in the package: ``module.name`` -> dispatcher."""
     from numba.core.registry import CPUDispatcher
 
-    import ca_env
-
     out: dict[str, object] = {}
-    for info in pkgutil.walk_packages(ca_env.__path__, "ca_env."):
+    for info in pkgutil.walk_packages([os.path.dirname(__file__)], "ca_env."):
         if info.name in _OPTIONAL or info.name == "ca_env.rulesets":
             continue
         module = importlib.import_module(info.name)

@@ -22,7 +22,8 @@ ALLOWED = {
     "policies": {"core", "rulelang"},
     "envs": {"core", "rulelang", "policies"},
     "bench": {"core", "rulelang", "policies", "envs"},
-    "cli": {"core", "rulelang", "policies", "envs", "bench", "verify", "runtime", "search"},
+    # (and the package itself, for ca_env.__version__: `ca-env --version`)
+    "cli": {"core", "rulelang", "policies", "envs", "bench", "verify", "runtime", "search", "package"},
     "package": {"envs"},  # ca_env/__init__.py: make, make_aec, make_vec, register, registry
 }
 
@@ -39,7 +40,7 @@ def part_of(module: str) -> str:
     pieces = module.split(".")
     if len(pieces) == 1:
         return "package"
-    return "cli" if pieces[1] == "cli" else pieces[1]
+    return "cli" if pieces[1] in ("cli", "warmup") else pieces[1]  # warmup.py: `ca-env warmup`
 
 
 def imports_of(path: Path, modules: set[str]) -> list[tuple[str, list[str], int]]:

@@ -65,9 +65,7 @@ def committed_board() -> Path | None:
 
     if REPO_ROOT is not None and (REPO_ROOT / BOARD_IN_CHECKOUT).is_file():
         return REPO_ROOT / BOARD_IN_CHECKOUT
-    import ca_env
-
-    packaged = Path(ca_env.__file__).resolve().parent / BOARD_IN_PACKAGE
+    packaged = Path(__file__).resolve().parents[1] / BOARD_IN_PACKAGE  # ca_env/board/
     return packaged if packaged.is_file() else None
 
 
@@ -90,13 +88,17 @@ class PolicyOptions:
 def observation_layout(zip_path: Path) -> tuple[int, int]:
     """(obs_range, num_states) of a plain SB3 zip, from the text description SB3 writes of the
     observation space (its shape: the flat one-hot window, ``num_channels(states) * (2r+1)^2``)."""
+    from ca_env.core.limits import read_capped
     from ca_env.core.observe import num_channels
-    from ca_env.policies.checkpoint import MAX_JSON_BYTES, _read_data
+    from ca_env.policies.checkpoint import MAX_JSON_BYTES
 
-    with zipfile.ZipFile(zip_path) as archive:
-        if archive.getinfo("data").file_size > MAX_JSON_BYTES:
-            raise SubmitError(f"{zip_path}: member 'data' is larger than {MAX_JSON_BYTES} bytes")
-        data = _read_data(archive, zip_path)
+    try:
+        with zipfile.ZipFile(zip_path) as archive, archive.open("data") as member:
+            data = json.loads(read_capped(member, MAX_JSON_BYTES, f"{zip_path}: member 'data'"))
+    except (KeyError, ValueError, zipfile.BadZipFile) as err:
+        raise SubmitError(f"{zip_path}: no readable member 'data' ({err})") from None
+    if not isinstance(data, dict):
+        raise SubmitError(f"{zip_path}: member 'data' is not a JSON object")
     space = data.get("observation_space")
     shape_text = space.get("_shape") if isinstance(space, dict) else None
     try:
