@@ -41,6 +41,7 @@ TUTORIALS = {
         "benchmark flat-10x5 (20 rounds, 1 seed(s)): mappo velocity",
         ("torch", "torchrl", "benchmarl"),
     ),
+    "submit_a_policy": (["--iterations", "2", "--num-steps", "16"], "(agent@", ("torch",)),
 }
 
 
@@ -102,8 +103,26 @@ def test_generated_parts_come_from_the_code(site: Path) -> None:
     benchmark = (site / "benchmark" / "index.html").read_text(encoding="utf-8")
     if first_policy:  # whatever the board holds now is embedded, not a copy
         assert f"<td>{first_policy[1].strip()}</td>" in benchmark
+    from ca_env.bench import report
+    from ca_env.bench.suite import DEFAULT_SUITE, get_suite
+
+    start = (site / "getting-started" / "index.html").read_text(encoding="utf-8")
+    suite = get_suite(DEFAULT_SUITE)
+    assert f"suite <strong>{suite.version}</strong>" in start and f"{len(suite.tasks)} tasks" in start
+    for name in (report.PLOT_IQM, report.PLOT_SEEDS, report.PLOT_PROFILES):
+        assert name in start
+    assert "velocity.png" not in start and "connectivity.png" not in start
     for png in ("slide", "convex", "concave", "no-surface", "no-way-past", "obstacle"):
         assert (site / "model" / "moves" / f"{png}.png").is_file()
+
+
+def test_api_pages_show_no_raw_roles(site: Path) -> None:
+    pages = sorted((site / "api").rglob("*.html"))
+    assert len(pages) >= 6
+    for page in pages:
+        html = page.read_text(encoding="utf-8")
+        raw = re.findall(r":(?:class|func|meth|mod|data|attr|exc|obj):<code>", html)
+        assert not raw, (page.relative_to(site), len(raw))
 
 
 def _screenshot(page: Path, png: Path) -> None:
@@ -189,6 +208,13 @@ def test_tutorial_runs(script: str, tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert expect in proc.stdout, proc.stdout[-3000:]
+    if script == "submit_a_policy":  # the place it prints is the board's it wrote
+        board = json.loads((tmp_path / "board" / "leaderboard.json").read_text(encoding="utf-8"))
+        ranking = [r["policy"] for r in board["ranking"]]
+        entry = board["ranking"][ranking.index("agent")]
+        line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("agent (agent@"))
+        assert f"rank {entry['rank']} of {len(ranking)}, score {entry['score']:.1f}" in line, line
+        assert len(ranking) > 2 and "iteration 2:" in proc.stdout
 
 
 def test_every_tutorial_is_run() -> None:

@@ -138,6 +138,10 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     )
     claims.set_defaults(handler=cmd_claims)
 
+    from ca_env.bench.submit import add_parsers  # bench submit, bench merge
+
+    add_parsers(bsub, DEFAULT_SUITE, DEFAULT_DB)
+
 
 def _suite(version: str):
     from ca_env.bench.suite import get_suite
@@ -161,7 +165,11 @@ def _read_db(db: str | None) -> str:
     """``--db`` as given, else the last run's database, else the committed leaderboard's."""
     if db is not None:
         return db
-    return DEFAULT_DB if Path(DEFAULT_DB).exists() else COMMITTED_DB
+    if Path(DEFAULT_DB).exists():
+        return DEFAULT_DB
+    from ca_env.bench.submit import committed_board  # the checkout's, else the installed copy
+
+    return str(committed_board() or COMMITTED_DB)
 
 
 def _report_inputs() -> dict[str, Path]:
@@ -169,6 +177,8 @@ def _report_inputs() -> dict[str, Path]:
     and seed are unchanged) and the learning-curve CSVs beside the shipped checkpoints."""
     from ca_env.bench.identity import REPO_ROOT
 
+    if REPO_ROOT is None:  # an installed package: no committed GIFs or curves to reuse
+        return {}
     return {"gif_cache": REPO_ROOT / COMMITTED_OUT, "curves_dir": REPO_ROOT / "baselines" / "learned"}
 
 

@@ -22,10 +22,22 @@ from __future__ import annotations
 
 import hashlib
 import importlib.resources
+import importlib.util
 from dataclasses import dataclass
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+
+def checkout_root() -> Path | None:
+    """The source checkout this package runs from (an editable install, or ``PYTHONPATH``), or
+    None for an installed wheel: nothing needs a checkout; paths inside one are stored relative
+    to it, so a database is the same whoever's checkout wrote it."""
+    root = Path(__file__).resolve().parents[2]
+    if (root / "pyproject.toml").is_file() and (root / "ca_env" / "__init__.py").is_file():
+        return root
+    return None
+
+
+REPO_ROOT: Path | None = checkout_root()
 #: names that are policies, not files (``make_policy`` and ``resolve_policy`` know them)
 NAMED_POLICIES = ("five", "eight", "twentytwo", "switch", "random", "stay")
 _PACKAGED_RULES = ("five", "eight", "twentytwo")
@@ -45,13 +57,15 @@ class PolicyIdentity:
 
 def canonical_spec(spec: str) -> str:
     """The one spelling of a runner spec: names stay, files become repo-relative POSIX paths
-    (absolute and resolved when outside the checkout)."""
+    (absolute and resolved when outside the checkout, or when there is no checkout)."""
     if spec in NAMED_POLICIES:
         return spec
     path = Path(spec).expanduser()
     if not path.exists():
         return spec
     resolved = path.resolve()
+    if REPO_ROOT is None:
+        return resolved.as_posix()
     try:
         return resolved.relative_to(REPO_ROOT).as_posix()
     except ValueError:
@@ -66,8 +80,10 @@ def _sha(*parts: bytes) -> str:
 
 
 def _path(spec: str) -> Path:
+    """A stored spec's file: relative specs are relative to the checkout (the current directory
+    when there is none)."""
     path = Path(spec)
-    return path if path.is_absolute() else REPO_ROOT / path
+    return path if path.is_absolute() or REPO_ROOT is None else REPO_ROOT / path
 
 
 def exported_from(rules_path: Path) -> Path | None:
@@ -94,6 +110,14 @@ def policy_identity(spec: str) -> PolicyIdentity:
     if spec in NAMED_POLICIES:  # stay, random: defined by their class
         return PolicyIdentity(spec, _sha(f"ca_env.policies.base:{spec}".encode()), "python")
     path = _path(spec)
+    if not path.is_file() and _is_callable(spec):  # module:function: defined by its module's source
+        module = spec.partition(":")[0]
+        found = importlib.util.find_spec(module.split(".")[0]) and importlib.util.find_spec(module)
+        if found is None or not found.origin or not Path(found.origin).is_file():
+            raise FileNotFoundError(f"policy {spec!r}: no module {module!r}")
+        return PolicyIdentity(
+            spec.rpartition(":")[2], _sha(spec.encode(), Path(found.origin).read_bytes()), "python"
+        )
     if not path.is_file():
         raise FileNotFoundError(f"policy {spec!r}: no such file")
     if path.suffix == ".rules":
@@ -102,6 +126,12 @@ def policy_identity(spec: str) -> PolicyIdentity:
             return PolicyIdentity(source.stem, _sha(source.read_bytes()), "rules")
         return PolicyIdentity(path.stem, _sha(path.read_bytes()), "rules")
     return PolicyIdentity(path.stem, _sha(path.read_bytes()), "checkpoint")
+
+
+def _is_callable(spec: str) -> bool:
+    from ca_env.policies.callable import is_callable_spec
+
+    return is_callable_spec(spec)
 
 
 def identity_or_fallback(spec: str, digest: str) -> PolicyIdentity:
