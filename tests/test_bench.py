@@ -15,7 +15,7 @@ from ca_env.bench.report import build_board, format_table
 from ca_env.bench.runner import Cell, evaluate_cell, run_suite
 from ca_env.bench.scoring import Trace, measure
 from ca_env.bench.store import DatabaseError, ResultStore
-from ca_env.bench.suite import SUITES, Suite, get_suite, suite_hash
+from ca_env.bench.suite import DEFAULT_SUITE, SUITES, Suite, get_suite, suite_hash
 from ca_env.cli import main
 from ca_env.core.simulator import Simulator
 from ca_env.policies import RulePolicy
@@ -348,11 +348,12 @@ def test_committed_leaderboard_is_small_and_of_the_current_suite() -> None:
         pytest.skip("no committed leaderboard/results.sqlite")
     size = sum(p.stat().st_size for p in board_dir.rglob("*") if p.is_file())
     assert size < 8 * 2**20, f"leaderboard/ holds {size} bytes"
-    v1 = get_suite("v1")
+    v1, current = get_suite("v1"), get_suite(DEFAULT_SUITE)
     with ResultStore(board_dir / "results.sqlite", readonly=True) as store:
         store.check_suite(V0.version, V0.hash)  # no stale v0 rows from an edited task
         store.check_suite(v1.version, v1.hash)
-        assert len(store.rows("v0")) > 0  # v0 stays readable beside v1
-        rows = store.rows("v1")
+        store.check_suite(current.version, current.hash)
+        assert len(store.rows("v0")) > 0 and len(store.rows("v1")) > 0  # older suites stay readable
+        rows = store.rows(current.version)
     board = json.loads((board_dir / "leaderboard.json").read_text())
-    assert board["suite_hash"] == v1.hash and board["rows"] == len(rows)
+    assert board["suite_hash"] == current.hash and board["rows"] == len(rows)

@@ -181,14 +181,17 @@ def test_cli_max_bytes_flag_sets_the_bound(capsys: pytest.CaptureFixture[str], m
     _one_line_exit_2(*run_cli(capsys, "simulate", "--max-bytes", "lots", "--rounds", "1"), "--max-bytes")
 
 
-def test_cli_gif_with_too_many_frames_is_refused(
+def test_cli_gif_with_many_frames_is_scaled_to_fit_the_bound(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch
 ) -> None:
+    """2001 frames of a walking 3x2 robot fit 64M only at smaller cells: the GIF is drawn that way
+    and says so (a GIF that fits at no size is refused before the run: tests/test_hardening2.py)."""
     monkeypatch.delenv(MAX_BYTES_ENV, raising=False)
     gif = tmp_path / "a.gif"
     argv = ["simulate", "--shape", "3x2", "--rounds", "2000", "--gif", str(gif), "--gif-frames", "100000"]
-    _one_line_exit_2(*run_cli(capsys, *argv, "--max-bytes", "64M"), "a GIF of 2001 frames")
-    assert not gif.exists()
+    code, out, err = run_cli(capsys, *argv, "--max-bytes", "64M")
+    assert code == 0 and gif.exists(), (code, out, err)
+    assert "to fit the memory bound" in out + err
 
 
 @pytest.mark.parametrize("rounds", ["18446744073709551616", str(MAX_ROUNDS + 1)])

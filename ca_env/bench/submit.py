@@ -268,9 +268,13 @@ class Placement:
 
     def line(self, suite: str) -> str:
         budget = "" if self.complete else " (a budget: not every seed of every task)"
+
+        def fmt(x: float | None) -> str:
+            return "-" if x is None or x != x else f"{x:.1f}"  # None or NaN: no run the score counts
+
         return (
             f"{self.policy} ({self.key}) on suite {suite}: rank {self.rank} of {self.of}, score "
-            f"{self.score:.1f}, 95% interval [{self.ci95[0]:.1f}, {self.ci95[1]:.1f}], {self.runs} runs{budget}"
+            f"{fmt(self.score)}, 95% interval [{fmt(self.ci95[0])}, {fmt(self.ci95[1])}], {self.runs} runs{budget}"
         )
 
 
