@@ -17,7 +17,13 @@ import time
 from collections.abc import Callable
 
 #: modules whose import needs an optional extra: never imported by the census
-_OPTIONAL = ("ca_env.envs.vec", "ca_env.envs.rllib", "ca_env.runtime.ray_actors")
+_OPTIONAL = (
+    "ca_env.envs.vec",
+    "ca_env.envs.rllib",
+    "ca_env.envs.torchrl",
+    "ca_env.envs.benchmarl",
+    "ca_env.runtime.ray_actors",
+)
 #: kernels no workload reaches, and why (kept short: each is compiled on first use instead)
 NOT_WARMED: dict[str, str] = {}
 
