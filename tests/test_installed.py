@@ -51,6 +51,8 @@ def test_the_package_comes_from_where_it_should() -> None:
 NEEDS = {
     "ca_env.envs.vec": "stable_baselines3",
     "ca_env.envs.rllib": "ray",
+    "ca_env.envs.torchrl": "torchrl",
+    "ca_env.envs.benchmarl": "benchmarl",
     "ca_env.runtime.ray_actors": "ray",
 }
 
