@@ -31,6 +31,7 @@ import numpy as np
 from ca_env.bench.scoring import CellMetrics, Trace, measure
 from ca_env.bench.suite import Task
 from ca_env.core import kernels as K
+from ca_env.core.simulator import first_round
 from ca_env.envs.config import EnvConfig
 from ca_env.envs.registration import env_config
 from ca_env.policies import Policy, RulePolicy, make_policy
@@ -203,11 +204,6 @@ def evaluate_seeds(
         return _trace(runner, "policy-runner", task, snapshot_every)
 
 
-def _first(value: Any) -> int | None:
-    """A stats "first round" column: None when it never happened (-1)."""
-    return None if value < 0 else int(value)
-
-
 def _evaluate(policy: Policy, task: Task, seed: int, snapshot_every: int) -> Evaluation:
     driver, evaluator = _make_driver(policy, task, seed)
     return _trace(driver, evaluator, task, snapshot_every)[0]
@@ -252,7 +248,7 @@ def _trace(driver: Any, evaluator: str, task: Task, snapshot_every: int) -> list
             components=comps[b],
             largest=largest[b],
             modules=n,
-            deadlock_round=_first(stats[K.S_DEADLOCK]),
+            deadlock_round=first_round(stats[K.S_DEADLOCK]),
             moves=int(stats[K.S_MOVES]),
             max_x=max_x[b],
             min_y=min_y[b],
@@ -260,8 +256,8 @@ def _trace(driver: Any, evaluator: str, task: Task, snapshot_every: int) -> list
             start_min_x=start_min_x,
             shape=(shape.width, shape.height, shape.depth),
             airborne_rounds=int(stats[K.S_AIRBORNE_ROUNDS]),
-            first_airborne_round=_first(stats[K.S_FIRST_AIRBORNE]),
-            livelock_round=_first(stats[K.S_LIVELOCK]),
+            first_airborne_round=first_round(stats[K.S_FIRST_AIRBORNE]),
+            livelock_round=first_round(stats[K.S_LIVELOCK]),
         )
         out.append(Evaluation(measure(trace, task.pass_x), evaluator, snapshots[b], world.terrain))
     return out

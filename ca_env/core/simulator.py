@@ -189,12 +189,18 @@ class Simulator:
         return [self.summary(b) for b in range(self.world.batch)]
 
 
+def first_round(value: int | np.integer) -> int | None:
+    """A stats "first round" column (deadlock, split, airborne, livelock): None when it never
+    happened (stored as -1)."""
+    return None if value < 0 else int(value)
+
+
 def summarize(world: WorldBatch, b: int, rule_names: tuple[str, ...], rule_counts: np.ndarray) -> RunSummary:
     """The RunSummary of world b, read off its stats row."""
     s = world.stats[b]
 
     def first(column: int) -> int | None:
-        return None if s[column] < 0 else int(s[column])
+        return first_round(s[column])
 
     n = world.modules
     rounds = int(s[K.S_ROUNDS])

@@ -14,6 +14,7 @@ from ca_env.core import kernels as K
 from ca_env.core.geometry import NUM_ACTIONS
 from ca_env.core.local import neighbourhoods, safe_move_masks
 from ca_env.core.observe import observe_all, observe_all_serial, state_bits
+from ca_env.core.simulator import first_round
 from ca_env.core.step import (
     NO_LOG,
     begin_round,
@@ -27,11 +28,6 @@ from ca_env.core.world import Shape, WorldBatch, initial_positions, parse_shape
 from ca_env.envs.config import EnvConfig
 
 _ALL_MOVES = (1 << NUM_ACTIONS) - 1
-
-
-def _first(value: np.int64) -> int | None:
-    """A stats "first round" column as an int, None when it never happened (-1)."""
-    return None if value < 0 else int(value)
 
 
 class LatticeBatch:
@@ -295,8 +291,8 @@ class LatticeBatch:
             "refused_moves_total": int(s[K.S_REFUSED]),
             "airborne": bool(s[K.S_TOUCHING] == 0),
             "airborne_rounds": int(s[K.S_AIRBORNE_ROUNDS]),
-            "deadlock_round": _first(s[K.S_DEADLOCK]),
-            "livelock_round": _first(s[K.S_LIVELOCK]),
+            "deadlock_round": first_round(s[K.S_DEADLOCK]),
+            "livelock_round": first_round(s[K.S_LIVELOCK]),
         }
 
     def state_crop(self, b: int, width: int, height: int) -> np.ndarray:
